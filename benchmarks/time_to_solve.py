@@ -48,6 +48,7 @@ import pathlib
 import platform
 import subprocess
 import sys
+import tempfile
 from typing import Any, Optional
 
 AGENTS = ("ppo", "sac", "ddpg", "td3")
@@ -340,9 +341,11 @@ def run_one(agent: str, task: str, cap: float, eval_interval: float, backend: st
       proc.wait()
       status = "killed at cap + grace"
   if proc.returncode not in (0, None) and status == "ok":
-    status = f"exit code {proc.returncode} (see {curve_path.with_suffix('.log').name})"
+    status = f"exit code {proc.returncode}"
   run = json.loads(curve_path.read_text()) if curve_path.exists() else {
       "agent": agent, "task": task, "curve": []}
+  if status != "ok":
+    run["log_tail"] = curve_path.with_suffix(".log").read_text()[-3000:]
   run["status"] = "reference (no training)" if agent == "classical" and status == "ok" else status
   run["process_wall_s"] = time.time() - start
   return run
@@ -381,8 +384,10 @@ def main(argv: Optional[list[str]] = None) -> int:
       parser.error(f"--tasks: got {t!r}, allowed {TASKS}")
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
-  work = out.parent / (out.stem + "_runs")
-  work.mkdir(exist_ok=True)
+  # Each run's record and log while it runs; the records end up in `out`, a failed run's log tail
+  # with them.
+  work = pathlib.Path(tempfile.mkdtemp(prefix="time_to_solve_"))
+  print(f"run records and logs in {work}", flush=True)
 
   machine = {"platform": platform.platform(), "processor": platform.processor(),
              "cpu_count": os.cpu_count(), "python": platform.python_version(),

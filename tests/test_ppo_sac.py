@@ -30,11 +30,12 @@ def cheap_env(**overrides) -> env_lib.SeaEnv:
 
 
 TINY_PPO = dict(num_envs=8, action_repeat=1, unroll_length=4, num_minibatches=2,
-                num_updates_per_batch=2,
-                iterations_per_chunk=2, policy_hidden_sizes=(16,), value_hidden_sizes=(16,),
+                num_updates_per_batch=2, iterations_per_chunk=2, policy_hidden_sizes=(16,),
+                value_hidden_sizes=(16,), eval_episodes=4)
+TINY_SAC = dict(num_envs=8, action_repeat=1, steps_per_chunk=10, grad_updates_per_step=2,
+                batch_size=16, replay_size=1024, min_replay_size=32, hidden_sizes=(16,),
                 eval_episodes=4)
-TINY_SAC = dict(num_envs=8, steps_per_chunk=10, grad_updates_per_step=2, batch_size=16, action_repeat=1,
-                replay_size=1024, min_replay_size=32, hidden_sizes=(16,), eval_episodes=4)
+"""Tiny runs, one control step per action, for exact bookkeeping."""
 
 
 # --------------------------------------------------------------------------------- configs
@@ -45,9 +46,10 @@ TINY_SAC = dict(num_envs=8, steps_per_chunk=10, grad_updates_per_step=2, batch_s
     ("gae_lambda", 1.5), ("learning_rate", 0.0), ("max_grad_norm", -1.0),
     ("activation", "sigmoid"), ("distribution", "beta"), ("policy_hidden_sizes", (0,)),
     ("value_hidden_sizes", [64]), ("stop_success_rate", 1.5), ("episode_length", 0),
-    ("iterations_per_chunk", 1.5)])
+    ("iterations_per_chunk", 1.5), ("learning_rate_schedule", "cosine"), ("desired_kl", 0.0),
+    ("action_repeat", 0)])
 def test_ppo_config_rejects_bad_values_naming_the_field(field, value):
-  # num_envs=6 does not divide into the default 4 minibatches.
+  # num_envs=6 does not divide into the default 8 minibatches.
   with pytest.raises(ValueError, match=field):
     ppo.PPOConfig(**{field: value})
 
@@ -61,7 +63,7 @@ def test_sac_config_rejects_bad_values_naming_the_field(field, value):
     sac.SACConfig(**{field: value})
 
 
-def test_make_trainer_rejects_sizes_that_do_not_divide_and_unknown_devices():
+def test_make_trainer_rejects_more_devices_than_exist():
   with pytest.raises(ValueError, match="num_devices"):
     ppo.make_trainer(ppo.PPOConfig(num_devices=jax.device_count() + 1), cheap_env())
   with pytest.raises(ValueError, match="num_devices"):
@@ -124,6 +126,24 @@ def test_ppo_chunk_no_recompile_bookkeeping_and_same_seed_same_run():
   assert metrics_c[0]["train/total_loss"] != metrics_a[0]["train/total_loss"]
   floats = [x for x in jax.tree.leaves(state_a) if jnp.issubdtype(x.dtype, jnp.floating)]
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in floats)
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_a_run_resumed_from_a_host_copy_of_its_state_ends_the_same(algo):
+  # Everything a run carries is in TrainState: a run stopped after one chunk, copied to numpy
+  # (what a checkpoint stores) and continued, ends bitwise as one that ran straight through.
+  module, config = {"ppo": (ppo, ppo.PPOConfig(**TINY_PPO)),
+                    "sac": (sac, sac.SACConfig(**TINY_SAC))}[algo]
+  trainer = module.make_trainer(config, cheap_env(episode_length=6))
+  straight, metrics, chunk = _run(trainer, 2, seed=5)
+  first, _, _ = _run(trainer, 1, seed=5)
+  saved = jax.device_get(first)
+  # Restored onto the state's own layout (as orbax restores into a target state).
+  restored = jax.tree.map(lambda x, like: jax.device_put(x, like.sharding), saved, first)
+  resumed, resumed_metrics = chunk(restored)
+  _assert_same(straight, resumed)
+  _assert_same(metrics[1], jax.device_get(resumed_metrics))
+  assert chunk._cache_size() == 1  # the restored state fits the compiled chunk
 
 
 def test_ppo_staggers_first_episodes():
