@@ -10,6 +10,8 @@ evaluation).
 
     python benchmarks/time_to_solve.py                       # all agents, both tasks, 300 s cap
     python benchmarks/time_to_solve.py --cap 60 --agents ppo --tasks reach
+    python benchmarks/time_to_solve.py --agents sac --tasks reach --set num_envs=128 \
+        --out /tmp/sac.json                              # a config field changed (repeatable)
 
 Physics: TASK_SPEC's (1 ms steps, 10 per control step), computed by the env's `fused` backend by
 default (`--backend`): the same MuJoCo dynamics as the `mjx` reference, about 10x faster on CPU
@@ -77,8 +79,9 @@ def env_config(agent: str, task: str, backend: str):
   return env_lib.EnvConfig(task=task, action_mode=mode, backend=backend)
 
 
-def agent_config(agent: str, task: str):
-  """The agent's config for a task (long `num_timesteps`: the cap ends the run).
+def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = None):
+  """The agent's config for a task (long `num_timesteps`: the cap ends the run), with
+  `overrides` (`--set FIELD=VALUE`) applied last.
 
   PPO and SAC: the modules' defaults (tuned on `reach` in position mode); on `seed` in torque
   mode, PPO holds each torque for 5 control steps instead of 20. DDPG and TD3: the DDPG module's
@@ -88,13 +91,41 @@ def agent_config(agent: str, task: str):
   if agent in ("ppo", "ppo_brax"):
     from sea_jax.agents import ppo
     if ACTION_MODES[task] == "torque":
-      return ppo.PPOConfig(action_repeat=5, discounting=0.95, unroll_length=16, **long)
-    return ppo.PPOConfig(**long)
-  if agent == "sac":
+      config = ppo.PPOConfig(action_repeat=5, discounting=0.95, unroll_length=16, **long)
+    else:
+      config = ppo.PPOConfig(**long)
+  elif agent == "sac":
     from sea_jax.agents import sac
-    return sac.SACConfig(**long)
-  from sea_jax.agents import ddpg
-  return ddpg.DDPGConfig(**{**ddpg.SEA_SETTINGS, "td3": agent == "td3", **long})
+    config = sac.SACConfig(**long)
+  else:
+    from sea_jax.agents import ddpg
+    config = ddpg.DDPGConfig(**{**ddpg.SEA_SETTINGS, "td3": agent == "td3", **long})
+  if not overrides:
+    return config
+  # Sequences arrive as JSON lists from the driver; the configs take tuples.
+  overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+  fields = {f.name for f in dataclasses.fields(config)}
+  unknown = sorted(set(overrides) - fields)
+  if unknown:
+    raise ValueError(f"--set: {type(config).__name__} has no field {unknown[0]!r}; "
+                     f"its fields: {sorted(fields)}")
+  return dataclasses.replace(config, **overrides)
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+  """`--set FIELD=VALUE` items as a dict; VALUE is a Python literal (`3`, `1e-3`, `(64, 64)`,
+  `None`) or else a string."""
+  import ast
+  out = {}
+  for item in items:
+    name, sep, text = item.partition("=")
+    if not sep or not name.isidentifier():
+      raise ValueError(f"--set: got {item!r}, expected FIELD=VALUE, e.g. num_envs=256")
+    try:
+      out[name] = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+      out[name] = text
+  return out
 
 
 def agent_module(agent: str):
@@ -156,7 +187,7 @@ def worker(args: argparse.Namespace) -> None:
             "final_error_p90": s["final_error_p90"], "final_speed_median": s["final_speed_median"],
             "return_mean": s["return_mean"]}
 
-  config = agent_config(args.agent, args.task)
+  config = agent_config(args.agent, args.task, json.loads(args.overrides))
   train_env = env_lib.SeaEnv(env_config(args.agent, args.task, args.backend))
   curve.set(config=_jsonable(dataclasses.asdict(config)),
             env_config=_jsonable(dataclasses.asdict(train_env.config)))
@@ -320,12 +351,12 @@ def _load() -> str:
 
 
 def run_one(agent: str, task: str, cap: float, eval_interval: float, backend: str,
-            curve_path: pathlib.Path) -> dict[str, Any]:
+            curve_path: pathlib.Path, overrides: dict[str, Any]) -> dict[str, Any]:
   """Starts the worker process of one run and waits for it (at most the cap and a grace)."""
   start = time.time()
   cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--agent", agent, "--task", task,
          "--cap", str(cap), "--eval-interval", str(eval_interval), "--backend", backend,
-         "--curve", str(curve_path),
+         "--curve", str(curve_path), "--overrides", json.dumps(overrides),
          "--start", repr(start)]
   env = dict(os.environ)
   env.pop("JAX_COMPILATION_CACHE_DIR", None)
@@ -363,12 +394,16 @@ def main(argv: Optional[list[str]] = None) -> int:
                       help="physics backend of the training and evaluation envs")
   parser.add_argument("--out", default=str(RESULTS / "time_to_solve.json"))
   parser.add_argument("--no-classical", action="store_true", help="skip the classical rows")
+  parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                      help="override a field of the agents' configs (repeatable), e.g. "
+                           "--set num_envs=256 --set 'hidden_sizes=(64, 64)'")
   # Worker arguments (one run, started by the driver).
   parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   parser.add_argument("--agent", help=argparse.SUPPRESS)
   parser.add_argument("--task", help=argparse.SUPPRESS)
   parser.add_argument("--curve", help=argparse.SUPPRESS)
   parser.add_argument("--start", type=float, default=None, help=argparse.SUPPRESS)
+  parser.add_argument("--overrides", default="{}", help=argparse.SUPPRESS)
   args = parser.parse_args(argv)
   if args.worker:
     worker(args)
@@ -382,6 +417,13 @@ def main(argv: Optional[list[str]] = None) -> int:
   for t in tasks:
     if t not in TASKS:
       parser.error(f"--tasks: got {t!r}, allowed {TASKS}")
+  try:  # checked here, before any run starts
+    overrides = parse_overrides(args.set)
+    for a in agents:
+      for t in tasks:
+        agent_config(a, t, overrides)
+  except (ValueError, TypeError) as e:
+    parser.error(str(e))
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
   # Each run's record and log while it runs; the records end up in `out`, a failed run's log tail
@@ -399,7 +441,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     load = _load()
     print(f"[{time.strftime('%H:%M:%S')}] {agent} on {task} (load {load}) ...", flush=True)
     run = run_one(agent, task, args.cap, args.eval_interval, args.backend,
-                  work / f"{agent}_{task}.json")
+                  work / f"{agent}_{task}.json", overrides if agent != "classical" else {})
     run["load_before"], run["load_after"] = load, _load()
     runs.append(run)
     row = summarize(run)
@@ -410,6 +452,7 @@ def main(argv: Optional[list[str]] = None) -> int:
   rows = [summarize(r) for r in runs]
   result = {"task_spec": "TASK_SPEC v1: solved = >= 90% of 256 deterministic episodes",
             "cap_s": args.cap, "eval_interval_s": args.eval_interval, "backend": args.backend,
+            "overrides": overrides,
             "machine": machine,
             "rows": rows, "runs": runs}
   out.write_text(json.dumps(result, indent=1, default=float))

@@ -42,9 +42,8 @@ of the physics state, so it resets with it under any auto-reset wrapper.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-from typing import Any, Literal, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sea_jax.agents import ddpg, networks, replay
+from sea_jax.agents import ddpg, networks, parallel, replay
 
 sys.path.insert(0, os.path.dirname(__file__))
 import probe_envs  # noqa: E402
@@ -303,7 +303,7 @@ _WORKER = textwrap.dedent("""
     import numpy as np
     sys.path.insert(0, TESTS_DIR)
     import probe_envs
-    from sea_jax.agents import ddpg
+    from sea_jax.agents import ddpg, parallel
     assert jax.device_count() == 2, jax.devices()
     config = ddpg.td3_config(num_timesteps=2 * 20 * 8, num_envs=8, steps_per_chunk=20,
                              warmup_steps=32, replay_size=2048, batch_size=32,
@@ -333,13 +333,13 @@ _WORKER = textwrap.dedent("""
       # ... learned from both devices' data: 37 learning steps (from env step 32 of 8 envs);
       # the normalizer saw 2 chunks x 20 steps x 8 envs.
       assert int(state.grad_steps) == 37, int(state.grad_steps)
-      assert int(ddpg._to_host(state.normalizer.count.lo)) == 320
+      assert int(parallel.to_host(state.normalizer.count.lo)) == 320
       # Each device steps its own envs and fills its own buffer (4 envs x 40 steps).
       goals = [np.asarray(s.data) for s in state.env_state.pipeline_state.addressable_shards]
       assert not np.allclose(goals[0][:, 2], goals[1][:, 2])
       assert state.replay.data.obs.shape[0] == 2048 and int(state.replay.size) == 160
       params = trainer.policy_params(state)
-      ev = ddpg._to_host(jax.jit(trainer.evaluate)(state, np.asarray(jax.random.PRNGKey(1))))
+      ev = parallel.to_host(jax.jit(trainer.evaluate)(state, np.asarray(jax.random.PRNGKey(1))))
       assert np.isfinite(ev["eval/episode_reward"])
     flat = np.concatenate([np.ravel(x) for x in jax.tree.leaves(params)])
     assert np.all(np.isfinite(flat))

@@ -22,8 +22,8 @@ _PPO_WORKER = textwrap.dedent("""
                                  process_id=int(sys.argv[1]))
     import numpy as np
     from sea_jax import env as env_lib
-    from sea_jax.agents import ppo
-    ppo.connect_processes()  # before the compilations, which may take the processes unequally long
+    from sea_jax.agents import parallel, ppo
+    parallel.connect_processes()  # before the compilations, which may take the processes unequally long
     assert jax.device_count() == 2, jax.devices()
     env = env_lib.SeaEnv(env_lib.EnvConfig(episode_length=6))
     try:
@@ -45,12 +45,12 @@ _PPO_WORKER = textwrap.dedent("""
       assert all(np.array_equal(s, shards[0]) for s in shards)
     # ... which were learned from all 8 envs: 4 iterations x 8 envs x 4 steps.
     assert trainer.env_steps(state) == 128, trainer.env_steps(state)
-    assert int(ppo.to_host(state.normalizer.count.lo)) == 128
+    assert int(parallel.to_host(state.normalizer.count.lo)) == 128
     # Each device steps its own envs: the goals of its 4 envs are not the other device's.
     goals = [np.asarray(s.data) for s in state.env_state.info["goal"].addressable_shards]
     assert all(g.shape == (8 // jax.device_count(), 3) for g in goals), [g.shape for g in goals]
     params = trainer.policy_params(state)
-    ev = ppo.to_host(jax.jit(trainer.evaluate_params)(params))
+    ev = parallel.to_host(jax.jit(trainer.evaluate_params)(params))
     flat = np.concatenate([np.ravel(x) for x in jax.tree.leaves(params)])
     assert np.all(np.isfinite(flat)) and np.isfinite(ev["eval/episode_reward"])
     np.save(os.environ["OUT"], flat)

@@ -17,6 +17,7 @@ import pytest
 from sea_jax import env as env_lib
 from sea_jax import evaluation
 from sea_jax import model
+from sea_jax.agents import loop
 from sea_jax.agents import ppo
 from sea_jax.agents import sac
 
@@ -79,9 +80,9 @@ def test_brax_kwargs_give_one_rollout_per_training_step():
 def test_evaluation_env_has_the_task_length_even_when_training_is_shorter():
   short = cheap_env(episode_length=50)
   assert short.episode_length == 50
-  assert ppo.full_length_env(short).episode_length == 500  # TASK_SPEC's reach
+  assert loop.full_length_env(short).episode_length == 500  # TASK_SPEC's reach
   full = cheap_env()
-  assert ppo.full_length_env(full) is full
+  assert loop.full_length_env(full) is full
 
 
 # --------------------------------------------------------------------------------- chunks

@@ -49,27 +49,26 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 import types
-from typing import Any, Callable, Mapping, NamedTuple, Optional, Protocol
+from typing import Any, Callable, Mapping, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from brax.envs.base import Env
 from brax.envs.base import State as EnvState
 from brax.training.acme import running_statistics
 from flax import struct
-from jax.experimental import multihost_utils
-from jax.sharding import Mesh, PartitionSpec as P
+from jax.sharding import PartitionSpec as P
 
+from sea_jax.agents import loop
 from sea_jax.agents import networks
+from sea_jax.agents import parallel
 from sea_jax.agents import replay
 
 Params = Any
-AXIS = "devices"
+AXIS = parallel.AXIS
 """Name of the mesh axis that envs and replay buffers are sharded along."""
 NOISE_TYPES = ("ou", "gaussian")
 
@@ -209,6 +208,11 @@ class DDPGConfig:
       raise ValueError(f"stop_success_rate: got {self.stop_success_rate}, must be in [0, 1]")
 
   @property
+  def env_steps_per_chunk(self) -> int:
+    """Env steps of one chunk (all envs, all devices)."""
+    return self.steps_per_chunk * self.num_envs * self.action_repeat
+
+  @property
   def num_critics(self) -> int:
     """Critics in the ensemble: 2 for TD3, 1 for DDPG."""
     return 2 if self.td3 else 1
@@ -225,15 +229,16 @@ class DDPGConfig:
 
 
 SEA_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
-    num_envs=128, action_repeat=5, steps_per_chunk=250, warmup_steps=20_000,
-    grad_updates_per_step=2, batch_size=256, discount=0.95, tau=0.01, noise_std=0.2,
+    num_timesteps=40_000_000, num_envs=128, action_repeat=5, steps_per_chunk=250,
+    warmup_steps=20_000, grad_updates_per_step=2, batch_size=256, discount=0.95, tau=0.01, noise_std=0.2,
     actor_learning_rate=1e-3, critic_learning_rate=1e-3, actor_hidden_sizes=(128, 128),
     critic_hidden_sizes=(128, 128)))
 """Overrides that learned TASK_SPEC's tasks on 2 shared CPU cores, `DDPGConfig(**SEA_SETTINGS)`
-(with the env's `backend='fused'`): DDPG solved `seed` in torque mode after 11 M env steps and
-`reach` in position mode after 9 M, each in about 3.5 min of wall time; TD3 solved `seed` in
-torque mode after 14 M (4.5 min). With the generic defaults (`action_repeat=1`) DDPG does not
-learn the arm."""
+(with the env's `backend='fused'`): with `benchmarks/time_to_solve.py` DDPG solved `seed` in
+torque mode after 11 M env steps (111 s) and `reach` in position mode after 7 M (73 s); TD3
+`seed` after 14 M (149 s) and `reach` after 8 M (83 s). `num_timesteps` is a budget that leaves
+room (the CLI stops at the first solving evaluation). With the generic defaults
+(`action_repeat=1`) DDPG does not learn the arm."""
 
 
 def td3_config(**overrides) -> DDPGConfig:
@@ -553,44 +558,24 @@ def _expand(mask: jax.Array, like: jax.Array) -> jax.Array:
 # --------------------------------------------------------------------------------------------
 
 
-class Policy(Protocol):
-
-  def __call__(self, obs: jax.Array, rng: Optional[jax.Array] = None
-               ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    ...
-
-
-class Trainer(NamedTuple):
-  """Pure functions of a DDPG/TD3 run; jit them at the top (`train` does).
-
-  Attributes:
-    init: `init(rng [2]) -> TrainState`, laid out on the mesh.
-    chunk: `chunk(state) -> (state, metrics)`: `steps_per_chunk` env steps with their gradient
-      steps in one `lax.scan`; metrics are replicated scalars (`train/...`).
-    evaluate: `evaluate(state, rng) -> metrics`: the deterministic policy on `num_eval_envs`
-      episodes from `rng`; `eval/episode_reward` (mean return) and `eval/episode_<m>` for each
-      env metric `m`, summed over the episode (TASK_SPEC's success: `eval/episode_success`).
-    make_policy: `make_policy(params: PolicyParams, deterministic=True) -> policy`, with
-      `policy(obs [..., obs_size], rng) -> (action [..., action_size], {})`; not deterministic
-      adds Gaussian noise of std `noise_std`. The policy answers every call: trained with
-      `action_repeat > 1`, it may be held for that many steps, or queried on every step (as
-      `sea_jax.evaluation.evaluate` does; on `reach` that scored as well as holding).
-    policy_params: `policy_params(state) -> PolicyParams` on the host (numpy), usable anywhere.
-    mesh: the device mesh.
-    config: the run's settings.
-  """
-
-  init: Callable[[jax.Array], TrainState]
-  chunk: Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]
-  evaluate: Callable[[TrainState, jax.Array], dict[str, jax.Array]]
-  make_policy: Callable[..., Policy]
-  policy_params: Callable[[TrainState], PolicyParams]
-  mesh: Mesh
-  config: DDPGConfig
+Policy = loop.Policy
+Trainer = loop.Trainer
 
 
 def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -> Trainer:
-  """Builds the pure functions of a DDPG/TD3 run on `env` (see `Trainer`).
+  """Builds the pure functions of a DDPG/TD3 run on `env` (see `sea_jax.agents.loop.Trainer`).
+
+  `chunk` runs `steps_per_chunk` agent steps with their gradient steps. `evaluate(state, rng)`
+  runs the deterministic policy on `num_eval_envs` episodes of `eval_env` from `rng`, each
+  action held for `action_repeat` env steps: `eval/episode_reward` (mean return) and
+  `eval/episode_<m>` for each env metric `m` summed over the episode (on the SEA env, whose
+  `success` is set at the last step only, `eval/episode_success` is TASK_SPEC's success rate).
+  Any Brax env works here; TASK_SPEC's own evaluation of a `SeaEnv` policy is
+  `sea_jax.evaluation.evaluate` (what the CLI and the benchmarks run). `evaluate_params` is
+  `evaluate` from host parameters with `config.eval_seed`. `make_policy(params,
+  deterministic=True)` answers every call: trained with `action_repeat > 1`, it may be held for
+  that many steps, or queried on every step (as `sea_jax.evaluation.evaluate` does; on `reach`
+  that scored as well as holding); not deterministic adds Gaussian noise of std `noise_std`.
 
   Args:
     config: the run's settings.
@@ -606,7 +591,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
       unknown.
   """
   eval_env = eval_env or env
-  mesh = _make_mesh(config)
+  mesh = parallel.make_mesh(config.num_devices)
   num_devices = mesh.devices.size
   for name in ("num_envs", "batch_size", "num_eval_envs"):
     if getattr(config, name) % num_devices:
@@ -770,12 +755,12 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     return ts, metrics
 
   # ---------------------------------------------------------------- evaluation
-  def local_evaluate(ts: TrainState, rng) -> dict[str, jax.Array]:
+  def local_evaluate(params: PolicyParams, rng) -> dict[str, jax.Array]:
     state = jax.vmap(eval_env.reset)(jax.random.split(device_rng(rng), local_eval_envs))
 
     def body(carry, _):
       state, active, sums = carry
-      action = nets.actor.apply(ts.actor_params, normalize(state.obs, ts.normalizer))
+      action = nets.actor.apply(params.actor, normalize(state.obs, params.normalizer))
       out = repeat_step(eval_env, state, action, config.action_repeat)
       values = {**out.metrics, "reward": out.reward}
       sums = {k: sums[k] + values[k] * active for k in sums}
@@ -798,7 +783,13 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
   shard_map = functools.partial(jax.shard_map, mesh=mesh, check_vma=False)
   init = shard_map(local_init, in_specs=P(), out_specs=specs)
   chunk = shard_map(local_chunk, in_specs=(specs,), out_specs=(specs, P()))
-  evaluate = shard_map(local_evaluate, in_specs=(specs, P()), out_specs=P())
+  evaluate_policy = shard_map(local_evaluate, in_specs=(P(), P()), out_specs=P())
+
+  def evaluate(ts: TrainState, rng) -> dict[str, jax.Array]:
+    return evaluate_policy(PolicyParams(normalizer=ts.normalizer, actor=ts.actor_params), rng)
+
+  def evaluate_params(params: PolicyParams) -> dict[str, jax.Array]:
+    return evaluate_policy(params, jax.random.PRNGKey(config.eval_seed))
 
   def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
     def policy(obs, rng=None):
@@ -810,10 +801,14 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     return policy
 
   def policy_params(ts: TrainState) -> PolicyParams:
-    return _to_host(PolicyParams(normalizer=ts.normalizer, actor=ts.actor_params))
+    return parallel.to_host(PolicyParams(normalizer=ts.normalizer, actor=ts.actor_params))
+
+  def env_steps(ts: TrainState) -> int:
+    return int(parallel.to_host(ts.env_steps))
 
   return Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=make_policy,
-                 policy_params=policy_params, mesh=mesh, config=config)
+                 policy_params=policy_params, evaluate_params=evaluate_params,
+                 env_steps=env_steps, mesh=mesh, config=config)
 
 
 def _zero_episode_metrics(env_state: EnvState) -> dict[str, jax.Array]:
@@ -831,32 +826,11 @@ def _episode_length(value: Optional[int], env: Env, name: str) -> int:
                    "DDPGConfig.episode_length")
 
 
-def _make_mesh(config: DDPGConfig) -> Mesh:
-  devices = jax.devices()
-  if config.num_devices is not None:
-    if jax.process_count() > 1 and config.num_devices != len(devices):
-      raise ValueError(f"num_devices: got {config.num_devices}; with {jax.process_count()} "
-                       f"processes use None (all {len(devices)} devices)")
-    if config.num_devices > len(devices):
-      raise ValueError(f"num_devices: got {config.num_devices}, only {len(devices)} devices")
-    devices = devices[:config.num_devices]
-  return Mesh(np.array(devices), (AXIS,))
-
-
-def _to_host(tree: Any) -> Any:
-  """Replicated (global) arrays to numpy, from this process's first shard of each."""
-  def get(x):
-    if isinstance(x, jax.Array):
-      return np.asarray(x.addressable_data(0))
-    return x
-  return jax.tree.map(get, tree)
-
-
 # --------------------------------------------------------------------------------------------
 # Brax-shaped entry point.
 # --------------------------------------------------------------------------------------------
 
-ProgressFn = Callable[[int, Mapping[str, float]], None]
+ProgressFn = loop.ProgressFn
 
 
 def train(
@@ -887,45 +861,5 @@ def train(
   """
   start = time.monotonic()
   trainer = make_trainer(config, env, eval_env)
-  if rng is None:
-    rng = jax.random.PRNGKey(config.seed)
-  rng = np.asarray(rng)  # a host value, the same in every process
-  eval_rng = np.asarray(jax.random.PRNGKey(config.eval_seed))
-  init = jax.jit(trainer.init)
-  chunk = jax.jit(trainer.chunk, donate_argnums=0)
-  evaluate = jax.jit(trainer.evaluate)
-
-  def solved(metrics):
-    success = metrics.get("eval/episode_success")
-    return (config.stop_success_rate is not None and success is not None
-            and success >= config.stop_success_rate)
-
-  def host(metrics):
-    return {k: float(v) for k, v in _to_host(metrics).items()}
-
-  if jax.process_count() > 1:
-    # gloo creates a collective's context on its first use and gives up on a peer that is 30 s
-    # late; meet once now, before the compilations, which may take the processes unequally long.
-    multihost_utils.sync_global_devices("sea_jax.agents.ddpg: processes connected")
-  state = init(rng)
-  metrics: dict[str, float] = {}
-  if config.eval_every:  # the untrained policy, as Brax's trainers report at step 0
-    metrics = host(evaluate(state, eval_rng))
-    metrics["walltime"] = time.monotonic() - start
-    if progress_fn is not None:
-      progress_fn(0, metrics)
-  steps_per_chunk = config.steps_per_chunk * config.num_envs * config.action_repeat
-  num_chunks = max(1, math.ceil(config.num_timesteps / steps_per_chunk))
-  for i in range(num_chunks):
-    if solved(metrics):
-      break
-    t0 = time.monotonic()
-    state, chunk_metrics = chunk(state)
-    metrics = host(chunk_metrics)
-    metrics["train/sps"] = steps_per_chunk / (time.monotonic() - t0)
-    if i == num_chunks - 1 or (config.eval_every and (i + 1) % config.eval_every == 0):
-      metrics.update(host(evaluate(state, eval_rng)))
-    metrics["walltime"] = time.monotonic() - start
-    if progress_fn is not None:
-      progress_fn(int(metrics["train/env_steps"]), metrics)
+  state, metrics = loop.run_chunks(trainer, rng, progress_fn, start)
   return trainer.make_policy, trainer.policy_params(state), metrics

@@ -28,7 +28,7 @@ Episodes: Brax's vmap and episode wrappers with sea_jax's fresh auto-reset
 drops the truncated step, so no advantage spans a reset. The first episodes are cut short at
 random (`stagger_episodes`), so envs do not all reset at once.
 
-Data parallel: as `sea_jax.agents.ddpg`, the `TrainState` is a global pytree on a 1-D mesh over
+Data parallel (`sea_jax.agents.parallel`): the `TrainState` is a global pytree on a 1-D mesh over
 `jax.devices()` (all processes' devices under `jax.distributed`) and `shard_map` runs the
 per-device iteration. Envs are sharded along the mesh; parameters, optimizer state, normalizer,
 key and counters are replicated and stay identical because gradients are averaged with
@@ -43,10 +43,9 @@ training uses shorter episodes.
 
 Public API:
   `PPOConfig`: settings, with defaults tuned for the SEA tasks.
-  `make_trainer(config, env, eval_env) -> Trainer(init, chunk, evaluate, make_policy, ...)`.
+  `make_trainer(config, env, eval_env) -> Trainer` (`sea_jax.agents.loop.Trainer`).
   `train(config, env, rng, progress_fn, eval_env) -> (make_policy, params, metrics)`.
   `train_brax(config, env, progress_fn, eval_env)`: the same through Brax's `ppo.train`.
-  `connect_processes()`: for loops of one's own under `jax.distributed` (`train` calls it).
 """
 
 from __future__ import annotations
@@ -55,11 +54,10 @@ import dataclasses
 import functools
 import math
 import time
-from typing import Any, Callable, Mapping, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from brax.envs.base import Env
 from brax.envs.base import State as EnvState
@@ -71,15 +69,16 @@ from brax.training.agents.ppo import losses as ppo_losses
 from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import optimizer as ppo_optimizer
 from flax import struct
-from jax.sharding import Mesh, PartitionSpec as P
+from jax.sharding import PartitionSpec as P
 
 from sea_jax import evaluation
 from sea_jax import wrappers
+from sea_jax.agents import loop
 from sea_jax.agents import networks
+from sea_jax.agents import parallel
 
 Params = Any
-AXIS = "devices"
-"""Name of the mesh axis that envs are sharded along."""
+AXIS = parallel.AXIS
 DISTRIBUTIONS = ("tanh_normal", "normal")
 LR_SCHEDULES = ("none", "adaptive_kl")
 
@@ -103,7 +102,7 @@ class PPOConfig:
   total over all devices and must divide by the number of devices times `num_minibatches`.
   """
 
-  num_timesteps: int = 5_000_000
+  num_timesteps: int = 20_000_000
   """Env steps to train for (rounded up to whole chunks); `train` may stop earlier, see
   `stop_success_rate`."""
   num_envs: int = 512
@@ -346,123 +345,27 @@ def stagger(env_state: EnvState, rng: jax.Array, episode_length: int, action_rep
                                  "steps": (start * action_repeat).astype(steps.dtype)})
 
 
-def full_length_env(env: Env) -> Env:
-  """The task's full-length env for TASK_SPEC's evaluation: `env` itself unless it is a `SeaEnv`
-  whose config shortens the episode, in which case a copy with the task's own length."""
-  from sea_jax import env as env_lib  # the evaluation env; agents do not need it otherwise
-
-  if isinstance(env, env_lib.SeaEnv) and env.config.episode_length is not None:
-    return env_lib.SeaEnv(dataclasses.replace(env.config, episode_length=None))
-  return env
-
-
-def make_mesh(num_devices: Optional[int]) -> Mesh:
-  """A 1-D mesh over all devices (every process's), or the first `num_devices` (one process)."""
-  devices = jax.devices()
-  if num_devices is not None:
-    if jax.process_count() > 1 and num_devices != len(devices):
-      raise ValueError(f"num_devices: got {num_devices}; with {jax.process_count()} processes "
-                       f"use None (all {len(devices)} devices)")
-    if num_devices > len(devices):
-      raise ValueError(f"num_devices: got {num_devices}, only {len(devices)} devices")
-    devices = devices[:num_devices]
-  return Mesh(np.array(devices), (AXIS,))
-
-
-def connect_processes() -> None:
-  """Runs one tiny collective over all processes' devices; a no-op in a single process.
-
-  Call it right after `jax.distributed.initialize` (`train` does). On CPU, collectives across
-  processes go through gloo, whose first collective over a set of devices creates their shared
-  context and gives up if a peer has not arrived within 30 s. Without this, that first
-  collective is in the first training chunk, and a process that compiles more than 30 s faster
-  than another fails. Once the context exists, later collectives wait for slow peers.
-  """
-  if jax.process_count() > 1:
-    from jax.experimental import multihost_utils
-    multihost_utils.sync_global_devices("sea_jax: all processes connected")
-
-
-def to_host(tree: Any) -> Any:
-  """Replicated (global) arrays to numpy, from this process's first shard of each."""
-  def get(x):
-    return np.asarray(x.addressable_data(0)) if isinstance(x, jax.Array) else x
-  return jax.tree.map(get, tree)
-
-
-def strip_weak_types(tree: Any) -> Any:
-  """Gives every leaf a strong dtype, so a chunk's output has its input's types (no recompile)."""
-  return jax.tree.map(lambda x: jnp.asarray(x).astype(jnp.asarray(x).dtype), tree)
-
-
-def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
-  """TASK_SPEC's evaluation as scalar metrics (jittable).
-
-  `eval/success_rate` is the solve criterion's quantity; `eval/episode_success` and
-  `eval/episode_final_error` repeat the mean success and final error under the names of
-  Brax's evaluator and `sea_jax.agents.ddpg`.
-  """
-  success = result.success.astype(jnp.float32)
-  return {
-      "eval/success_rate": jnp.mean(success),
-      "eval/episode_success": jnp.mean(success),
-      "eval/final_error_median": jnp.median(result.final_error),
-      "eval/final_error_p90": jnp.percentile(result.final_error, 90),
-      "eval/episode_final_error": jnp.mean(result.final_error),
-      "eval/final_speed_median": jnp.median(result.final_speed),
-      "eval/episode_reward": jnp.mean(result.episode_return),
-      "eval/peak_torque_max": jnp.max(result.peak_torque),
-      "eval/blowups": jnp.sum(result.blowups),
-  }
-
-
 # --------------------------------------------------------------------------------------------
 # The trainer: pure functions over TrainState.
 # --------------------------------------------------------------------------------------------
 
-Policy = Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
-
-
-class Trainer(NamedTuple):
-  """Pure functions of a PPO run; jit them at the top (`train` does).
-
-  Attributes:
-    init: `init(rng [2]) -> TrainState`, laid out on the mesh.
-    chunk: `chunk(state) -> (state, metrics)`: `iterations_per_chunk` training iterations in one
-      `lax.scan`; metrics are replicated scalars (`train/...`).
-    evaluate: `evaluate(state, rng) -> metrics`: TASK_SPEC's evaluation of the deterministic
-      policy (`evaluation_metrics`); its episodes come from `config.eval_seed`, so `rng` is not
-      used (it is taken for the trainers' common signature).
-    make_policy: `make_policy(params: PolicyParams, deterministic=True) -> policy` with
-      `policy(obs [..., obs_size], rng) -> (action [..., action_size], extras)` (Brax's
-      inference function).
-    policy_params: `policy_params(state) -> PolicyParams` on the host (numpy), usable anywhere.
-    evaluate_params: `evaluate_params(params: PolicyParams) -> metrics`, the same evaluation from
-      host parameters (runs on one device).
-    env_steps: `env_steps(state) -> int` on the host.
-    mesh: the device mesh.
-    config: the run's settings.
-  """
-
-  init: Callable[[jax.Array], TrainState]
-  chunk: Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]
-  evaluate: Callable[[TrainState, jax.Array], dict[str, jax.Array]]
-  make_policy: Callable[..., Policy]
-  policy_params: Callable[[TrainState], PolicyParams]
-  evaluate_params: Callable[[PolicyParams], dict[str, jax.Array]]
-  env_steps: Callable[[TrainState], int]
-  mesh: Mesh
-  config: PPOConfig
+Policy = loop.Policy
+Trainer = loop.Trainer
 
 
 def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) -> Trainer:
-  """Builds the pure functions of a PPO run on `env` (see `Trainer`).
+  """Builds the pure functions of a PPO run on `env` (see `sea_jax.agents.loop.Trainer`).
+
+  `chunk` runs `iterations_per_chunk` training iterations; `evaluate` and `evaluate_params` are
+  TASK_SPEC's evaluation (`loop.evaluation_metrics`) on `config.eval_episodes` episodes from
+  `config.eval_seed` (so `evaluate` ignores its `rng`); `make_policy` is Brax's inference
+  function.
 
   Args:
     config: the run's settings.
     env: an unbatched Brax env with actions in [-1, 1] (a `SeaEnv`); batching, time limit and
       auto-reset happen here.
-    eval_env: the `SeaEnv` to evaluate on; default `full_length_env(env)`.
+    eval_env: the `SeaEnv` to evaluate on; default `loop.full_length_env(env)`.
 
   Returns:
     The trainer.
@@ -471,8 +374,8 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     ValueError: a size does not divide by the number of devices, or the episode length is
       unknown.
   """
-  eval_env = eval_env or full_length_env(env)
-  mesh = make_mesh(config.num_devices)
+  eval_env = eval_env or loop.full_length_env(env)
+  mesh = parallel.make_mesh(config.num_devices)
   num_devices = mesh.devices.size
   if config.num_envs % (num_devices * config.num_minibatches):
     raise ValueError(f"num_envs: got {config.num_envs}, must be divisible by the {num_devices} "
@@ -511,7 +414,7 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     normalizer = running_statistics.init_state(jnp.zeros((env.observation_size,), jnp.float32))
     state = TrainState(params=params, opt_state=optimizer.init(params), normalizer=normalizer,
                        env_state=env_state, rng=k_run, iterations=jnp.zeros((), jnp.int32))
-    return strip_weak_types(state)
+    return parallel.strip_weak_types(state)
 
   # ---------------------------------------------------------------- one SGD pass
   def sgd_pass(carry, rng, data, normalizer):
@@ -578,7 +481,7 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     metrics.update({f"train/{k}": jax.lax.pmean(jnp.mean(v), AXIS)
                     for k, v in m["loss"].items()})
     metrics["train/iterations"] = ts.iterations
-    return strip_weak_types(ts), metrics
+    return parallel.strip_weak_types(ts), metrics
 
   # ---------------------------------------------------------------- evaluation
   def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
@@ -586,7 +489,7 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
 
   def evaluate_params(params: PolicyParams) -> dict[str, jax.Array]:
     policy = evaluation.obs_policy(make_policy(params, deterministic=True))
-    return evaluation_metrics(evaluation.evaluate(
+    return loop.evaluation_metrics(evaluation.evaluate(
         eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed))
 
   def evaluate(ts: TrainState, rng: Optional[jax.Array] = None) -> dict[str, jax.Array]:
@@ -601,10 +504,10 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
                         check_vma=False)
 
   def policy_params(ts: TrainState) -> PolicyParams:
-    return to_host(PolicyParams(ts.normalizer, ts.params.policy, ts.params.value))
+    return parallel.to_host(PolicyParams(ts.normalizer, ts.params.policy, ts.params.value))
 
   def env_steps(ts: TrainState) -> int:
-    return int(to_host(ts.iterations)) * config.env_steps_per_iteration
+    return int(parallel.to_host(ts.iterations)) * config.env_steps_per_iteration
 
   return Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=make_policy,
                  policy_params=policy_params, evaluate_params=evaluate_params,
@@ -615,65 +518,7 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
 # Brax-shaped entry points.
 # --------------------------------------------------------------------------------------------
 
-ProgressFn = Callable[[int, Mapping[str, float]], None]
-
-
-def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
-               progress_fn: Optional[ProgressFn] = None, start: Optional[float] = None
-               ) -> tuple[Any, dict[str, float]]:
-  """The host loop shared by `train` here and in `sea_jax.agents.sac`: init, chunks, evaluations.
-
-  Not pure: compiles (ahead of time, timed), runs chunks, evaluates and calls `progress_fn`
-  between chunks. Stops after the evaluation that first reaches `config.stop_success_rate`.
-
-  Args:
-    trainer: a PPO or SAC `Trainer` (with `config.num_timesteps`, `env_steps_per_chunk`,
-      `eval_every`, `stop_success_rate`, `seed`).
-    rng: `[2]` key of the run; default `jax.random.PRNGKey(config.seed)`.
-    progress_fn: `progress_fn(env_steps, metrics)` after every chunk, metrics as floats:
-      `train/...`, `eval/...` after evaluations, `walltime` (s since `start`),
-      `compile/chunk_s` and `compile/eval_s` (compile times).
-    start: `time.monotonic()` at the start of the run (default: now).
-
-  Returns:
-    The final `TrainState` and the last metrics.
-  """
-  start = time.monotonic() if start is None else start
-  config = trainer.config
-  rng = np.asarray(jax.random.PRNGKey(config.seed) if rng is None else rng)  # same everywhere
-  connect_processes()
-  state = jax.jit(trainer.init)(rng)
-  t0 = time.monotonic()
-  chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
-  compile_chunk = time.monotonic() - t0
-  t0 = time.monotonic()
-  evaluate = jax.jit(trainer.evaluate_params).lower(trainer.policy_params(state)).compile()
-  compile_eval = time.monotonic() - t0
-
-  num_chunks = max(1, math.ceil(config.num_timesteps / config.env_steps_per_chunk))
-  metrics: dict[str, float] = {}
-  for i in range(num_chunks):
-    t0 = time.monotonic()
-    state, chunk_metrics = chunk(state)
-    metrics = {k: float(v) for k, v in to_host(chunk_metrics).items()}
-    metrics["train/sps"] = config.env_steps_per_chunk / (time.monotonic() - t0)
-    metrics["train/env_steps"] = float(trainer.env_steps(state))
-    metrics["compile/chunk_s"] = compile_chunk
-    metrics["compile/eval_s"] = compile_eval
-    last = i == num_chunks - 1
-    if last or (config.eval_every and (i + 1) % config.eval_every == 0):
-      t0 = time.monotonic()
-      eval_metrics = to_host(evaluate(trainer.policy_params(state)))
-      metrics.update({k: float(v) for k, v in eval_metrics.items()})
-      metrics["eval/time_s"] = time.monotonic() - t0
-    metrics["walltime"] = time.monotonic() - start
-    if progress_fn is not None:
-      progress_fn(int(metrics["train/env_steps"]), metrics)
-    success = metrics.get("eval/success_rate")
-    if (config.stop_success_rate is not None and success is not None
-        and success >= config.stop_success_rate):
-      break
-  return state, metrics
+ProgressFn = loop.ProgressFn
 
 
 def train(
@@ -692,7 +537,8 @@ def train(
     env: an unbatched Brax env, usually a `SeaEnv` (see `make_trainer`).
     rng: `[2]` key of the run; default `jax.random.PRNGKey(config.seed)`. The same key gives
       bitwise the same run on the same devices.
-    progress_fn: `progress_fn(env_steps, metrics)` after every chunk (see `run_chunks`).
+    progress_fn: `progress_fn(env_steps, metrics)` at step 0 and after every chunk
+      (see `sea_jax.agents.loop.run_chunks`).
     eval_env: the `SeaEnv` to evaluate on (default: `env` at the task's full episode length).
 
   Returns:
@@ -702,7 +548,7 @@ def train(
   """
   start = time.monotonic()
   trainer = make_trainer(config, env, eval_env)
-  state, metrics = run_chunks(trainer, rng, progress_fn, start)
+  state, metrics = loop.run_chunks(trainer, rng, progress_fn, start)
   return trainer.make_policy, trainer.policy_params(state), metrics
 
 
@@ -756,13 +602,13 @@ def train_brax(
   from brax.training.agents.ppo import train as brax_ppo  # heavy; only this entry point needs it
 
   start = time.monotonic()
-  eval_env = eval_env or full_length_env(env)
+  eval_env = eval_env or loop.full_length_env(env)
   nets_for_eval = make_networks(config, env.observation_size, env.action_size)
   inference_fn = ppo_networks.make_inference_fn(nets_for_eval)
 
   def evaluate_params(params):
     policy = evaluation.obs_policy(inference_fn((params[0], params[1]), deterministic=True))
-    return evaluation_metrics(evaluation.evaluate(
+    return loop.evaluation_metrics(evaluation.evaluate(
         eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed))
 
   evaluate_jit = jax.jit(evaluate_params)
@@ -774,7 +620,7 @@ def train_brax(
     latest["params"] = params
 
   def on_progress(step, training_metrics):  # ... then this, with its training metrics
-    metrics = {k: float(v) for k, v in to_host(evaluate_jit(latest["params"])).items()}
+    metrics = {k: float(v) for k, v in parallel.to_host(evaluate_jit(latest["params"])).items()}
     metrics.update({k: float(v) for k, v in training_metrics.items()})
     metrics["walltime"] = time.monotonic() - start
     history.append(metrics)

@@ -23,8 +23,9 @@ Before learning starts the replay is filled by the initial (random) policy, as B
 Time limits are truncations (Brax's episode wrapper with sea_jax's fresh auto-reset): Brax's
 critic loss masks the truncated transition, whose next observation is the reset one.
 
-Data parallel as `sea_jax.agents.ppo` (a global `TrainState` on a 1-D device mesh, `shard_map`
-with Brax's pmap semantics): envs and replay buffers are sharded, the rest replicated.
+Data parallel as `sea_jax.agents.ppo` (`sea_jax.agents.parallel`: a global `TrainState` on a
+1-D device mesh, `shard_map` with Brax's pmap semantics): envs and replay buffers are sharded,
+the rest replicated.
 Evaluation is TASK_SPEC's (`sea_jax.evaluation.evaluate` on the full-length task env).
 
 Public API:
@@ -53,49 +54,52 @@ from brax.training.acme import running_statistics
 from brax.training.agents.sac import losses as sac_losses
 from brax.training.agents.sac import networks as sac_networks
 from flax import struct
-from jax.sharding import Mesh, PartitionSpec as P
+from jax.sharding import PartitionSpec as P
 
 from sea_jax import evaluation
 from sea_jax import wrappers
+from sea_jax.agents import loop
 from sea_jax.agents import networks
-from sea_jax.agents import ppo
+from sea_jax.agents import parallel
 from sea_jax.agents import replay
 
 Params = Any
-AXIS = ppo.AXIS
-ProgressFn = ppo.ProgressFn
+AXIS = parallel.AXIS
+ProgressFn = loop.ProgressFn
 
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
   """Settings of a SAC run, validated on construction.
 
-  The defaults were tried on `reach` in position mode: as for PPO, each action is held for 0.1 s
-  (`action_repeat=10`) and discounted per transition (`discounting=0.9`, about a second); the
-  networks are narrower than Brax's (128 instead of 256 units) with a larger step size, which
-  learned about twice as fast per env step on this task. On 2 CPU cores SAC reached about 50-60%
-  success on `reach` after 3 M env steps (6-7 min), where the temperature rose again: the
-  precision the success test asks for needs a narrower policy than Brax's target entropy allows
-  (`target_entropy`).
+  The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in about 70 s,
+  4 M env steps, with `benchmarks/time_to_solve.py`). They are DDPG's `SEA_SETTINGS` where the
+  two share a meaning: each action is held for 5 control steps (`action_repeat=5`, 20 Hz
+  decisions), 128 envs, 2 gradient steps per vectorized step (one per 320 env steps), a discount
+  of 0.95 per transition (about a second), step size 1e-3, 128-unit networks, and the SAC paper's
+  target entropy `-action_size` (Brax's `-0.5 * action_size` keeps the policy too wide for the
+  success test's 0.05 rad). The previous defaults (64 envs, `action_repeat=10`, 8 gradient steps
+  per vectorized step, Brax's target entropy) reached about 60% on `reach` in 5 minutes. On
+  `seed` in torque mode these settings do not succeed within 5 minutes (final errors of 1-3 rad).
 
   Env-step counts count single-env control steps (one vectorized step of `num_envs` envs with
   `action_repeat` is `num_envs * action_repeat` env steps). `num_envs`, `batch_size` and
   `replay_size` are totals over all devices and must divide by the number of devices.
   """
 
-  num_timesteps: int = 2_000_000
+  num_timesteps: int = 20_000_000
   """Env steps to train for (rounded up to whole chunks); `train` may stop earlier, see
   `stop_success_rate`."""
-  num_envs: int = 64
+  num_envs: int = 128
   """Envs stepped in parallel (over all devices)."""
   episode_length: Optional[int] = None
   """Training time limit in env steps, marked as truncation; None: the env's `episode_length`."""
-  action_repeat: int = 10
-  """Control steps each action is held for (Brax's `EpisodeWrapper`): a transition spans 0.1 s,
+  action_repeat: int = 5
+  """Control steps each action is held for (Brax's `EpisodeWrapper`): a transition spans 0.05 s,
   long enough for a link-angle reference to show in the return (see `sea_jax.agents.ppo`)."""
-  steps_per_chunk: int = 64
+  steps_per_chunk: int = 100
   """Vectorized env steps per compiled chunk; control returns to the host between chunks."""
-  grad_updates_per_step: int = 8
+  grad_updates_per_step: int = 2
   """Gradient steps after each vectorized env step (of `num_envs` transitions)."""
   batch_size: int = 256
   """Minibatch size of a gradient step (over all devices)."""
@@ -107,12 +111,12 @@ class SACConfig:
   """Adam step size of the actor and the critics (Brax's `learning_rate`)."""
   alpha_learning_rate: float = 3e-4
   """Adam step size of the temperature's log (fixed at 3e-4 in Brax's `sac.train`)."""
-  discounting: float = 0.9
+  discounting: float = 0.95
   """Discount factor gamma per transition (per `action_repeat` control steps), in [0, 1)."""
   target_entropy: Optional[float] = None
-  """Entropy the temperature is tuned toward, nats; None: Brax's `-0.5 * action_size` (-1.5
-  here). Lower values (the SAC paper's `-action_size`) let the policy narrow down sooner."""
-  tau: float = 0.005
+  """Entropy the temperature is tuned toward, nats; None: the SAC paper's `-action_size` (-3
+  here; Brax's `sac.train` uses `-0.5 * action_size`)."""
+  tau: float = 0.01
   """Target-critic soft-update rate (Q' <- tau Q + (1 - tau) Q'), in (0, 1]."""
   reward_scaling: float = 1.0
   """Factor on rewards in the critic target."""
@@ -254,45 +258,22 @@ def make_networks(config: SACConfig, obs_size: int, action_size: int
 # The trainer.
 # --------------------------------------------------------------------------------------------
 
-Policy = ppo.Policy
-
-
-class Trainer(NamedTuple):
-  """Pure functions of a SAC run; jit them at the top (`train` does).
-
-  Attributes:
-    init: `init(rng [2]) -> TrainState`, laid out on the mesh.
-    chunk: `chunk(state) -> (state, metrics)`: `steps_per_chunk` env steps with their gradient
-      steps in one `lax.scan`; metrics are replicated scalars (`train/...`).
-    evaluate: `evaluate(state, rng) -> metrics`: TASK_SPEC's evaluation of the deterministic
-      policy (`ppo.evaluation_metrics`); episodes from `config.eval_seed`, `rng` unused.
-    make_policy: `make_policy(params: PolicyParams, deterministic=True) -> policy` with
-      `policy(obs [..., obs_size], rng) -> (action [..., action_size], {})` (Brax's).
-    policy_params: `policy_params(state) -> PolicyParams` on the host (numpy).
-    evaluate_params: `evaluate_params(params: PolicyParams) -> metrics` from host parameters.
-    env_steps: `env_steps(state) -> int` on the host.
-    mesh: the device mesh.
-    config: the run's settings.
-  """
-
-  init: Callable[[jax.Array], TrainState]
-  chunk: Callable[[TrainState], tuple[TrainState, dict[str, jax.Array]]]
-  evaluate: Callable[[TrainState, jax.Array], dict[str, jax.Array]]
-  make_policy: Callable[..., Policy]
-  policy_params: Callable[[TrainState], PolicyParams]
-  evaluate_params: Callable[[PolicyParams], dict[str, jax.Array]]
-  env_steps: Callable[[TrainState], int]
-  mesh: Mesh
-  config: SACConfig
+Policy = loop.Policy
+Trainer = loop.Trainer
 
 
 def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) -> Trainer:
-  """Builds the pure functions of a SAC run on `env` (see `Trainer`).
+  """Builds the pure functions of a SAC run on `env` (see `sea_jax.agents.loop.Trainer`).
+
+  `chunk` runs `steps_per_chunk` env steps with their gradient steps; `evaluate` and
+  `evaluate_params` are TASK_SPEC's evaluation (`loop.evaluation_metrics`) on
+  `config.eval_episodes` episodes from `config.eval_seed` (`evaluate` ignores its `rng`);
+  `make_policy` is Brax's inference function.
 
   Args:
     config: the run's settings.
     env: an unbatched Brax env with actions in [-1, 1] (a `SeaEnv`).
-    eval_env: the `SeaEnv` to evaluate on; default `ppo.full_length_env(env)`.
+    eval_env: the `SeaEnv` to evaluate on; default `loop.full_length_env(env)`.
 
   Returns:
     The trainer.
@@ -301,8 +282,8 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
     ValueError: a size does not divide by the number of devices, or the episode length is
       unknown.
   """
-  eval_env = eval_env or ppo.full_length_env(env)
-  mesh = ppo.make_mesh(config.num_devices)
+  eval_env = eval_env or loop.full_length_env(env)
+  mesh = parallel.make_mesh(config.num_devices)
   num_devices = mesh.devices.size
   for name in ("num_envs", "batch_size", "replay_size"):
     if getattr(config, name) % num_devices:
@@ -325,7 +306,8 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
   q_opt = optax.adam(config.learning_rate)
   alpha_opt = optax.adam(config.alpha_learning_rate)
   # Brax's losses use `action_size` only for the target entropy, -0.5 * action_size.
-  entropy_size = action_size if config.target_entropy is None else -2.0 * config.target_entropy
+  target_entropy = -action_size if config.target_entropy is None else config.target_entropy
+  entropy_size = -2.0 * target_entropy
   alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
       nets, reward_scaling=config.reward_scaling, discounting=config.discounting,
       action_size=entropy_size)
@@ -354,7 +336,7 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
         normalizer=running_statistics.init_state(zeros_obs), replay=buffer.init(example),
         env_state=train_env.reset(jax.random.split(device_rng(k_env), local_envs)), rng=k_run,
         steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
-    return ppo.strip_weak_types(state)
+    return parallel.strip_weak_types(state)
 
   # ---------------------------------------------------------------- one gradient step
   def sgd_step(ts: TrainState, rng) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -423,7 +405,7 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
       metrics[f"train/{k}"] = jnp.sum(m[k] * learning) / jnp.maximum(jnp.sum(learning), 1.0)
     metrics["train/grad_steps"] = ts.grad_steps
     metrics["train/replay_size"] = ts.replay.size * num_devices
-    return ppo.strip_weak_types(ts), metrics
+    return parallel.strip_weak_types(ts), metrics
 
   # ---------------------------------------------------------------- evaluation
   def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
@@ -431,7 +413,7 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
 
   def evaluate_params(params: PolicyParams) -> dict[str, jax.Array]:
     policy = evaluation.obs_policy(make_policy(params, deterministic=True))
-    return ppo.evaluation_metrics(evaluation.evaluate(
+    return loop.evaluation_metrics(evaluation.evaluate(
         eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed))
 
   def evaluate(ts: TrainState, rng: Optional[jax.Array] = None) -> dict[str, jax.Array]:
@@ -445,10 +427,10 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
                         check_vma=False)
 
   def policy_params(ts: TrainState) -> PolicyParams:
-    return ppo.to_host(PolicyParams(ts.normalizer, ts.policy_params))
+    return parallel.to_host(PolicyParams(ts.normalizer, ts.policy_params))
 
   def env_steps(ts: TrainState) -> int:
-    return int(ppo.to_host(ts.steps)) * config.env_steps_per_step
+    return int(parallel.to_host(ts.steps)) * config.env_steps_per_step
 
   return Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=make_policy,
                  policy_params=policy_params, evaluate_params=evaluate_params,
@@ -470,7 +452,8 @@ def train(
     config: the run's settings.
     env: an unbatched Brax env, usually a `SeaEnv`.
     rng: `[2]` key of the run; default `jax.random.PRNGKey(config.seed)`.
-    progress_fn: `progress_fn(env_steps, metrics)` after every chunk (see `ppo.run_chunks`).
+    progress_fn: `progress_fn(env_steps, metrics)` at step 0 and after every chunk
+      (see `sea_jax.agents.loop.run_chunks`).
     eval_env: the `SeaEnv` to evaluate on (default: `env` at the task's full episode length).
 
   Returns:
@@ -478,7 +461,7 @@ def train(
   """
   start = time.monotonic()
   trainer = make_trainer(config, env, eval_env)
-  state, metrics = ppo.run_chunks(trainer, rng, progress_fn, start)
+  state, metrics = loop.run_chunks(trainer, rng, progress_fn, start)
   return trainer.make_policy, trainer.policy_params(state), metrics
 
 
@@ -512,7 +495,7 @@ def train_brax(
   """
   from brax.training.agents.sac import train as brax_sac  # heavy; only this entry point needs it
 
-  eval_env = eval_env or ppo.full_length_env(env)
+  eval_env = eval_env or loop.full_length_env(env)
   num_chunks = max(1, -(-config.num_timesteps // config.env_steps_per_chunk))
   num_evals = (num_chunks // config.eval_every if config.eval_every else 1) + 1
   network_factory = functools.partial(
@@ -536,8 +519,8 @@ def train_brax(
   nets = make_networks(config, env.observation_size, env.action_size)
   inference_fn = sac_networks.make_inference_fn(nets)
   policy = evaluation.obs_policy(inference_fn(params, deterministic=True))
-  final = jax.jit(lambda: ppo.evaluation_metrics(evaluation.evaluate(
+  final = jax.jit(lambda: loop.evaluation_metrics(evaluation.evaluate(
       eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed)))()
   metrics = {k: float(v) for k, v in metrics.items()}
-  metrics.update({k: float(v) for k, v in ppo.to_host(final).items()})
+  metrics.update({k: float(v) for k, v in parallel.to_host(final).items()})
   return make_policy, params, metrics
