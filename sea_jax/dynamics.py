@@ -81,8 +81,9 @@ class SpringLaw:
         raise ValueError(f"spring param[{i}] for 'softening': got {param[i]}, must be > 0 rad")
       if k in ("hardening", "deadzone") and not param[i] >= 0:
         raise ValueError(f"spring param[{i}] for {k!r}: got {param[i]}, must be >= 0")
-    return cls(kind=kinds, stiffness=jnp.asarray(stiffness, jnp.float32),
-               param=jnp.asarray(param, jnp.float32))
+    # JAX's default float: float32, or float64 under x64.
+    return cls(kind=kinds, stiffness=jnp.asarray(stiffness, float),
+               param=jnp.asarray(param, float))
 
   @property
   def is_linear(self) -> bool:
@@ -214,7 +215,7 @@ class SEAJoint:
     for name, v in (("M", M), ("J", J)):
       if not np.isfinite(v) or v <= 0:
         raise ValueError(f"{name}: got {v}, must be finite and > 0 kg m^2")
-    f = lambda v: jnp.asarray(v, jnp.float32)
+    f = lambda v: jnp.asarray(v, float)  # float32, or float64 under x64
     return cls(M=f(M), C=f(C), G=f(G), J=f(J), B=f(B),
                spring=SpringLaw.create([K], kind, param))
 
@@ -386,7 +387,7 @@ class ArmGeometry:
       slot[b] = i
       axis[b] = m.jnt_axis[j]
     rot = np.stack([_quat_mat(q) for q in m.body_quat])
-    f = lambda a: jnp.asarray(a, jnp.float32)
+    f = lambda a: jnp.asarray(a, float)  # float32, or float64 under x64
     return cls(parent=tuple(int(p) for p in m.body_parentid), joint_slot=tuple(slot),
                body_pos=f(m.body_pos), body_rot=f(rot), body_ipos=f(m.body_ipos),
                axis=f(axis), body_mass=f(m.body_mass), gravity=f(m.opt.gravity))

@@ -195,7 +195,7 @@ class SeaSystem:
   @classmethod
   def from_model(cls, m: mujoco.MjModel, arm: model_lib.ArmConfig) -> "SeaSystem":
     idx = model_lib.ArmIndex.from_model(m)
-    f = lambda a: jnp.asarray(a, jnp.float32)
+    f = lambda a: jnp.asarray(a, float)
     return cls(
         stiffness=f(arm.stiffness), rotor_inertia=f(m.body_inertia[idx.rotor_body]),
         link_mass=f(m.body_mass[idx.link_body]), link_inertia=f(m.body_inertia[idx.link_body]),
@@ -247,8 +247,8 @@ class SeaEnv(Env):
     self.geometry = model_lib.arm_geometry(self.mj_model)
     self.gains = control.PDGains(kp=config.kp, kd=config.kd)
     self._backend = _Backend(config.backend, self.mj_model)
-    self._half_width = jnp.asarray(REACH_HALF_WIDTH, jnp.float32)
-    self._position_range = jnp.asarray(POSITION_RANGE, jnp.float32)
+    self._half_width = jnp.asarray(REACH_HALF_WIDTH, float)
+    self._position_range = jnp.asarray(POSITION_RANGE, float)
     self._torque_limit = float(config.arm.torque_limit)
 
   # ------------------------------------------------------------------ Brax API
@@ -275,7 +275,7 @@ class SeaEnv(Env):
   def sample_task(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Start link angles and goal of one episode, `([3], [3])`."""
     if self.config.task == "seed":
-      return jnp.asarray(SEED_START, jnp.float32), jnp.asarray(SEED_GOAL, jnp.float32)
+      return jnp.asarray(SEED_START, float), jnp.asarray(SEED_GOAL, float)
     k0, k1 = jax.random.split(rng)
     box = lambda k: jax.random.uniform(k, (3,), minval=-self._half_width, maxval=self._half_width)
     return box(k0), box(k1)
@@ -301,9 +301,9 @@ class SeaEnv(Env):
   def step(self, state: State, action: jax.Array) -> State:
     cfg, idx = self.config, self.index
     goal = state.info["goal"]
-    bad_action = jnp.sum(~jnp.isfinite(action)).astype(jnp.float32)
+    bad_action = jnp.sum(~jnp.isfinite(action)).astype(float)
     a = jnp.clip(jnp.nan_to_num(action, nan=0.0, posinf=1.0, neginf=-1.0), -1.0, 1.0)
-    clipped = jnp.sum(jnp.isfinite(action) & (jnp.abs(action) > 1.0)).astype(jnp.float32)
+    clipped = jnp.sum(jnp.isfinite(action) & (jnp.abs(action) > 1.0)).astype(float)
 
     physics = self._backend.with_system(idx, self.sys, self._linear)
     law = self.spring_law.replace(stiffness=self.sys.stiffness)
@@ -342,7 +342,7 @@ class SeaEnv(Env):
     ctrl = jnp.where(ok, ctrl, 0.0)
     reward, terms = self._reward_terms(data, goal, ctrl)
     reward = jnp.where(ok, reward, cfg.blowup_penalty)
-    blowup = (~ok).astype(jnp.float32)
+    blowup = (~ok).astype(float)
     done = jnp.maximum(state.done, blowup)
     info = {**state.info, "ctrl": ctrl, "q_ref": q_ref}
     # Keep metrics that wrappers added (Brax's EvalWrapper adds 'reward').
@@ -374,7 +374,7 @@ class SeaEnv(Env):
   def _observe(self, data, goal: jax.Array) -> jax.Array:
     s = self.joint_state(data)
     q = s["q"]
-    frac = self.step_index(data).astype(jnp.float32) / self.config.horizon
+    frac = self.step_index(data).astype(float) / self.config.horizon
     return jnp.concatenate([
         wrap_error(q, goal), jnp.sin(q), jnp.cos(q), VELOCITY_SCALE * s["qvel"],
         self.spring_torques(data) / self._torque_limit, VELOCITY_SCALE * s["thetavel"],
@@ -394,7 +394,7 @@ class SeaEnv(Env):
         "precision": jnp.exp(-sq / 0.01),
         "velocity": jnp.tanh(jnp.sum(s["qvel"]**2) / 4.0),
         "torque": jnp.mean((ctrl / self._torque_limit)**2),
-        "success": success(s["q"], s["qvel"], goal).astype(jnp.float32),
+        "success": success(s["q"], s["qvel"], goal).astype(float),
     }
     scales = dataclasses.asdict(self.config.reward_scales)
     return sum(scales[k] * v for k, v in terms.items()), terms
@@ -402,8 +402,8 @@ class SeaEnv(Env):
   def _metrics(self, data, goal, ctrl, blowup, bad_action, clipped, terms) -> dict[str, jax.Array]:
     s = self.joint_state(data)
     err = jnp.abs(wrap_error(s["q"], goal))
-    ok = success(s["q"], s["qvel"], goal).astype(jnp.float32)
-    last = (self.step_index(data) >= self.config.horizon).astype(jnp.float32)
+    ok = success(s["q"], s["qvel"], goal).astype(float)
+    last = (self.step_index(data) >= self.config.horizon).astype(float)
     metrics = {
         # Per step; Brax's evaluator sums these over an episode, so the last-step-only ones
         # (success, final_error) sum to the episode's TASK_SPEC outcome.

@@ -192,3 +192,16 @@ def test_eq2_natural_frequency_and_energy():
   s = np.nonzero((d[:-1] < 0) & (d[1:] >= 0))[0]
   omega = 2 * math.pi / (np.mean(np.diff(s)) * 5e-4)
   assert abs(omega - float(p.natural_frequency())) / omega < FREQ_RTOL
+
+
+def test_parameters_follow_jax_precision():
+  # float32 by default; under x64 the pure dynamics run in float64 end to end, so a user can
+  # check eq. (2) against a double-precision reference.
+  assert _eq2_joint().spring.stiffness.dtype == jnp.float32
+  with jax.enable_x64(True):
+    joint = _eq2_joint()
+    geom = model.arm_geometry(model.make_model(model.ArmConfig()))
+    for leaf in (joint.M, joint.spring.stiffness, joint.spring.param, geom.body_pos):
+      assert leaf.dtype == jnp.float64, leaf.dtype
+    x = jnp.zeros(4, jnp.float64).at[0].set(0.1)
+    assert dynamics.sea_step(joint, x, jnp.zeros((), jnp.float64), 1e-3).dtype == jnp.float64

@@ -242,3 +242,16 @@ def test_fresh_auto_reset_draws_new_episodes(env):
   assert float(jnp.min(jnp.abs(goals[1] - goals[0]))) > 1e-3
   np.testing.assert_allclose(s.pipeline_state.time, 0.01, atol=1e-6)
   np.testing.assert_allclose(s.obs[:, 18:21] * env_lib.REACH_HALF_WIDTH, s.info["goal"], atol=1e-5)
+
+
+def test_double_precision_env_keeps_its_state_types():
+  # Under x64 every float of the state is float64 and a step returns the types it was given
+  # (a lax.scan over steps, as the trainers run, needs that).
+  with jax.enable_x64(True):
+    env = env_lib.SeaEnv(env_lib.EnvConfig(action_mode="torque"))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    after = jax.jit(env.step)(state, jnp.full(3, 0.3))
+    dtypes = lambda s: jax.tree.map(lambda x: x.dtype, s)
+    assert dtypes(after) == dtypes(state)
+    assert {str(x.dtype) for x in jax.tree.leaves(state) if jnp.issubdtype(x.dtype, jnp.floating)
+            } == {"float64"}

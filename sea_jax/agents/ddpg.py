@@ -235,8 +235,8 @@ SEA_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
     critic_hidden_sizes=(128, 128)))
 """Overrides that learned TASK_SPEC's tasks on 2 shared CPU cores, `DDPGConfig(**SEA_SETTINGS)`
 (with the env's `backend='fused'`): with `benchmarks/time_to_solve.py` DDPG solved `seed` in
-torque mode after 11 M env steps (111 s) and `reach` in position mode after 7 M (73 s); TD3
-`seed` after 14 M (149 s) and `reach` after 8 M (83 s). `num_timesteps` is a budget that leaves
+torque mode after 12 M env steps (109 s) and `reach` in position mode after 6.7 M (69 s); TD3
+`seed` after 14.6 M (142 s) and `reach` after 6.9 M (84 s). `num_timesteps` is a budget that leaves
 room (the CLI stops at the first solving evaluation). With the generic defaults
 (`action_repeat=1`) DDPG does not learn the arm."""
 

@@ -72,8 +72,8 @@ ProgressFn = loop.ProgressFn
 class SACConfig:
   """Settings of a SAC run, validated on construction.
 
-  The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in about 70 s,
-  4 M env steps, with `benchmarks/time_to_solve.py`). They are DDPG's `SEA_SETTINGS` where the
+  The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in 77 s,
+  4.8 M env steps, 100% success, with `benchmarks/time_to_solve.py`). They are DDPG's `SEA_SETTINGS` where the
   two share a meaning: each action is held for 5 control steps (`action_repeat=5`, 20 Hz
   decisions), 128 envs, 2 gradient steps per vectorized step (one per 320 env steps), a discount
   of 0.95 per transition (about a second), step size 1e-3, 128-unit networks, and the SAC paper's
