@@ -12,6 +12,8 @@ evaluation).
     python benchmarks/time_to_solve.py --cap 60 --agents ppo --tasks reach
     python benchmarks/time_to_solve.py --agents sac --tasks reach --set num_envs=128 \
         --out /tmp/sac.json                              # a config field changed (repeatable)
+    python benchmarks/time_to_solve.py --agents sac --tasks seed --no-classical --merge
+                                                         # re-measure one row of the table
 
 Physics: TASK_SPEC's (1 ms steps, 10 per control step), computed by the env's `fused` backend by
 default (`--backend`): the same MuJoCo dynamics as the `mjx` reference, about 10x faster on CPU
@@ -84,7 +86,8 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   `overrides` (`--set FIELD=VALUE`) applied last.
 
   PPO and SAC: the modules' defaults (tuned on `reach` in position mode); on `seed` in torque
-  mode, PPO holds each torque for 5 control steps instead of 20. DDPG and TD3: the DDPG module's
+  mode, PPO holds each torque for 5 control steps instead of 20 and SAC aims at a higher entropy
+  (`sac.TORQUE_MODE_TARGET_ENTROPY`, 0 instead of -3). DDPG and TD3: the DDPG module's
   `SEA_SETTINGS`.
   """
   long = dict(num_timesteps=200_000_000)
@@ -96,7 +99,10 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
       config = ppo.PPOConfig(**long)
   elif agent == "sac":
     from sea_jax.agents import sac
-    config = sac.SACConfig(**long)
+    if ACTION_MODES[task] == "torque":
+      config = sac.SACConfig(target_entropy=sac.TORQUE_MODE_TARGET_ENTROPY, **long)
+    else:
+      config = sac.SACConfig(**long)
   else:
     from sea_jax.agents import ddpg
     config = ddpg.DDPGConfig(**{**ddpg.SEA_SETTINGS, "td3": agent == "td3", **long})
@@ -394,6 +400,9 @@ def main(argv: Optional[list[str]] = None) -> int:
                       help="physics backend of the training and evaluation envs")
   parser.add_argument("--out", default=str(RESULTS / "time_to_solve.json"))
   parser.add_argument("--no-classical", action="store_true", help="skip the classical rows")
+  parser.add_argument("--merge", action="store_true",
+                      help="replace only these runs' rows in an existing --out (same cap, eval "
+                           "interval and backend), keeping the others")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                       help="override a field of the agents' configs (repeatable), e.g. "
                            "--set num_envs=256 --set 'hidden_sizes=(64, 64)'")
@@ -425,6 +434,17 @@ def main(argv: Optional[list[str]] = None) -> int:
   except (ValueError, TypeError) as e:
     parser.error(str(e))
   out = pathlib.Path(args.out)
+  earlier = None
+  if args.merge:
+    try:
+      earlier = json.loads(out.read_text())
+    except (OSError, ValueError) as e:
+      parser.error(f"--merge: cannot read {out}: {e}")
+    for key, value in (("cap_s", args.cap), ("eval_interval_s", args.eval_interval),
+                       ("backend", args.backend)):
+      if earlier.get(key) != value:
+        parser.error(f"--merge: {out} has {key}={earlier.get(key)!r}, this run {value!r}; "
+                     "merged rows must be measured alike")
   out.parent.mkdir(parents=True, exist_ok=True)
   # Each run's record and log while it runs; the records end up in `out`, a failed run's log tail
   # with them.
@@ -443,19 +463,29 @@ def main(argv: Optional[list[str]] = None) -> int:
     run = run_one(agent, task, args.cap, args.eval_interval, args.backend,
                   work / f"{agent}_{task}.json", overrides if agent != "classical" else {})
     run["load_before"], run["load_after"] = load, _load()
+    run["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    run["overrides"] = overrides if agent != "classical" else {}
     runs.append(run)
     row = summarize(run)
     print(f"  solved={row['solved']} time={row['time_to_solve_s']} "
           f"best={row['best_success_rate']} status={row['status']}", flush=True)
   machine["load_at_end"] = _load()
 
+  if earlier is not None:
+    new = {(r["agent"], r["task"]) for r in runs}
+    runs = [r for r in earlier["runs"] if (r["agent"], r["task"]) not in new] + runs
+    order = {a: i for i, a in enumerate(("classical",) + AGENTS + OPTIONAL_AGENTS)}
+    runs.sort(key=lambda r: (order.get(r["agent"], len(order)), TASKS.index(r["task"])))
+    machine = {**earlier["machine"], "merged": earlier["machine"].get("merged", []) + [
+        {**machine, "runs": sorted(f"{a} {t}" for a, t in new)}]}
   rows = [summarize(r) for r in runs]
   result = {"task_spec": "TASK_SPEC v1: solved = >= 90% of 256 deterministic episodes",
             "cap_s": args.cap, "eval_interval_s": args.eval_interval, "backend": args.backend,
-            "overrides": overrides,
             "machine": machine,
             "rows": rows, "runs": runs}
-  out.write_text(json.dumps(result, indent=1, default=float))
+  tmp = out.with_suffix(".tmp")
+  tmp.write_text(json.dumps(result, indent=1, default=float))
+  os.replace(tmp, out)  # a failed write leaves earlier results untouched
   print_table(rows, args.cap, machine)
   print(f"wrote {out}")
   return 0

@@ -68,6 +68,13 @@ AXIS = parallel.AXIS
 ProgressFn = loop.ProgressFn
 
 
+TORQUE_MODE_TARGET_ENTROPY = 0.0
+"""`target_entropy` that learned `seed` in torque mode (solved in 168 s): the default -3 lets
+the policy settle early near the start pose (final errors of 1-3 rad after 25 M env steps), so
+torque commands need more exploration than the link-angle references of position mode, where a
+target of 0 plateaued at about 70% success on `reach`."""
+
+
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
   """Settings of a SAC run, validated on construction.
@@ -79,8 +86,8 @@ class SACConfig:
   of 0.95 per transition (about a second), step size 1e-3, 128-unit networks, and the SAC paper's
   target entropy `-action_size` (Brax's `-0.5 * action_size` keeps the policy too wide for the
   success test's 0.05 rad). The previous defaults (64 envs, `action_repeat=10`, 8 gradient steps
-  per vectorized step, Brax's target entropy) reached about 60% on `reach` in 5 minutes. On
-  `seed` in torque mode these settings do not succeed within 5 minutes (final errors of 1-3 rad).
+  per vectorized step, Brax's target entropy) reached about 60% on `reach` in 5 minutes. In
+  torque mode use `target_entropy=TORQUE_MODE_TARGET_ENTROPY` (0): with it SAC solved `seed`.
 
   Env-step counts count single-env control steps (one vectorized step of `num_envs` envs with
   `action_repeat` is `num_envs * action_repeat` env steps). `num_envs`, `batch_size` and

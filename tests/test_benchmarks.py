@@ -1,0 +1,96 @@
+"""The pure parts of `benchmarks/time_to_solve.py`: config overrides and the table rows.
+
+(The benchmark itself trains for minutes per run; its figures are in `benchmarks/results/`.)
+"""
+
+import importlib.util
+import pathlib
+
+import pytest
+
+_PATH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "time_to_solve.py"
+
+
+@pytest.fixture(scope="module")
+def tts():
+  spec = importlib.util.spec_from_file_location("time_to_solve", _PATH)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module
+
+
+def test_overrides_parse_literals_and_reach_the_config(tts):
+  over = tts.parse_overrides(["num_envs=256", "hidden_sizes=(64, 64)", "target_entropy=None",
+                              "activation=tanh"])
+  assert over == {"num_envs": 256, "hidden_sizes": (64, 64), "target_entropy": None,
+                  "activation": "tanh"}
+  config = tts.agent_config("sac", "reach", over)
+  assert (config.num_envs, config.hidden_sizes, config.activation) == (256, (64, 64), "tanh")
+  # As the driver passes them to a worker: JSON lists back to tuples.
+  assert tts.agent_config("sac", "reach", {"hidden_sizes": [32]}).hidden_sizes == (32,)
+  # DDPG and TD3 start from SEA_SETTINGS, TD3 with its options on.
+  td3 = tts.agent_config("td3", "seed", {"noise_std": 0.3})
+  assert td3.td3 and td3.action_repeat == 5 and td3.noise_std == 0.3
+
+
+@pytest.mark.parametrize("items, match", [
+    (["num_envs"], "FIELD=VALUE"), (["=3"], "FIELD=VALUE"), (["2x=3"], "FIELD=VALUE")])
+def test_malformed_overrides_are_refused(tts, items, match):
+  with pytest.raises(ValueError, match=match):
+    tts.parse_overrides(items)
+
+
+def test_unknown_or_bad_fields_name_themselves(tts):
+  with pytest.raises(ValueError, match="'bogus'"):
+    tts.agent_config("ppo", "reach", {"bogus": 1})
+  with pytest.raises(ValueError, match="num_envs"):
+    tts.agent_config("ddpg", "reach", {"num_envs": -1})
+
+
+def test_driver_rejects_bad_flags_before_any_run(tts, tmp_path, capsys):
+  out = tmp_path / "result.json"
+  out.write_text("earlier results")
+  with pytest.raises(SystemExit) as e:
+    tts.main(["--agents", "sac", "--set", "bogus=1", "--out", str(out)])
+  assert e.value.code == 2 and "bogus" in capsys.readouterr().err
+  with pytest.raises(SystemExit):
+    tts.main(["--agents", "a2c", "--out", str(out)])
+  assert out.read_text() == "earlier results"
+
+
+def test_summary_row_is_the_first_solving_evaluation(tts):
+  run = {"agent": "ppo", "task": "reach", "compile_chunk_s": 9.0,
+         "mjx_check": {"success_rate": 0.93},
+         "curve": [dict(wall_s=20.0, env_steps=100, success_rate=0.5, final_error_median=0.2),
+                   dict(wall_s=30.0, env_steps=200, success_rate=0.92, final_error_median=0.03),
+                   dict(wall_s=40.0, env_steps=300, success_rate=0.95, final_error_median=0.02)]}
+  row = tts.summarize(run)
+  assert row["solved"] and row["time_to_solve_s"] == 30.0 and row["env_steps"] == 200
+  assert row["best_success_rate"] == 0.95 and row["mjx_check_success_rate"] == 0.93
+  unsolved = tts.summarize({**run, "curve": run["curve"][:1]})
+  assert not unsolved["solved"] and unsolved["time_to_solve_s"] is None
+  assert unsolved["env_steps"] == 100
+
+
+def test_merge_replaces_only_the_rerun_rows(tts, tmp_path, monkeypatch):
+  def fake_run(success):
+    def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides):
+      return {"agent": agent, "task": task, "status": "ok", "curve": [dict(
+          wall_s=10.0, env_steps=1, success_rate=success, final_error_median=0.01)]}
+    return run_one
+
+  out = tmp_path / "tts.json"
+  monkeypatch.setattr(tts, "run_one", fake_run(0.5))
+  assert tts.main(["--agents", "ppo,sac", "--no-classical", "--out", str(out)]) == 0
+  monkeypatch.setattr(tts, "run_one", fake_run(1.0))
+  assert tts.main(["--agents", "sac", "--tasks", "seed", "--no-classical", "--merge",
+                   "--out", str(out)]) == 0
+  import json
+  rows = {(r["agent"], r["task"]): r["solved"] for r in json.loads(out.read_text())["rows"]}
+  assert rows == {("ppo", "seed"): False, ("ppo", "reach"): False, ("sac", "seed"): True,
+                  ("sac", "reach"): False}
+  # Rows measured differently are not merged, and the file stays as it was.
+  before = out.read_text()
+  with pytest.raises(SystemExit):
+    tts.main(["--agents", "sac", "--cap", "60", "--merge", "--out", str(out)])
+  assert out.read_text() == before
