@@ -7,8 +7,6 @@ the episode-end handling and that the learner learns; subprocesses check 2 devic
 from __future__ import annotations
 
 import os
-import socket
-import subprocess
 import sys
 import textwrap
 
@@ -17,10 +15,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sea_jax.agents import ddpg, networks, parallel, replay
+from sea_jax.agents import ddpg, networks, replay
 
 sys.path.insert(0, os.path.dirname(__file__))
 import probe_envs  # noqa: E402
+import workers  # noqa: E402
 
 TOL = 1e-6
 """Tolerance of float32 arithmetic checks."""
@@ -348,29 +347,12 @@ _WORKER = textwrap.dedent("""
 """).replace("TESTS_DIR", repr(os.path.dirname(os.path.abspath(__file__))))
 
 
-def _worker_env(out, devices):
-  env = dict(os.environ, OUT=str(out), JAX_PLATFORMS="cpu")
-  env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
-  return env
-
-
 def test_two_devices_and_two_processes_end_with_identical_params(tmp_path):
   # Two local devices (the pure trainer; the worker checks sharding and replication) ...
-  res = subprocess.run([sys.executable, "-c", _WORKER], env=_worker_env(tmp_path / "local.npy", 2),
-                       capture_output=True, text=True, timeout=240)
-  assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+  workers.run_local(_WORKER, tmp_path / "local.npy", devices=2, timeout=240)
   # ... and two processes of one device each on 127.0.0.1 (`train`, gloo collectives).
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-  procs = [subprocess.Popen([sys.executable, "-c", _WORKER, str(i), str(port)],
-                            env=_worker_env(tmp_path / f"p{i}.npy", 1),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-           for i in range(2)]
-  outs = [p.communicate(timeout=300)[0] for p in procs]
-  for p, o in zip(procs, outs):
-    assert p.returncode == 0, o[-4000:]
-  p0, p1 = np.load(tmp_path / "p0.npy"), np.load(tmp_path / "p1.npy")
+  out0, out1 = workers.run_two_processes(_WORKER, tmp_path, timeout=300)
+  p0, p1 = np.load(out0), np.load(out1)
   np.testing.assert_array_equal(p0, p1)  # both processes end with the same parameters
   # The same global computation on the same 2-device mesh: bitwise the local devices' result.
   np.testing.assert_array_equal(p0, np.load(tmp_path / "local.npy"))

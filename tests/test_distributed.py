@@ -5,13 +5,11 @@ Each test runs a worker in fresh Python processes, since the device count is fix
 per process. (The DDPG/TD3 counterparts live in `tests/test_ddpg.py`.)
 """
 
-import os
-import socket
-import subprocess
-import sys
 import textwrap
 
 import numpy as np
+
+import workers
 
 _PPO_WORKER = textwrap.dedent("""
     import os, sys
@@ -88,47 +86,22 @@ _SAC_WORKER = textwrap.dedent("""
 """)
 
 
-def _worker_env(out, devices):
-  env = dict(os.environ, OUT=str(out), JAX_PLATFORMS="cpu")
-  env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
-  return env
-
-
 def test_ppo_two_local_devices(tmp_path):
   out = tmp_path / "params.npy"
-  res = subprocess.run([sys.executable, "-c", _PPO_WORKER], env=_worker_env(out, 2),
-                       capture_output=True, text=True, timeout=400)
-  assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+  workers.run_local(_PPO_WORKER, out, devices=2, timeout=400)
   assert np.all(np.isfinite(np.load(out)))
   goals = np.load(str(out) + ".goals.npy")  # [device 0's 4 envs; device 1's 4 envs]
   assert not np.allclose(goals[:4], goals[4:])
 
 
 def test_ppo_two_processes_end_with_identical_params(tmp_path):
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-  procs = [subprocess.Popen([sys.executable, "-c", _PPO_WORKER, str(i), str(port)],
-                            env=_worker_env(tmp_path / f"p{i}.npy", 1),
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-           for i in range(2)]
-  try:
-    outs = [p.communicate(timeout=400)[0] for p in procs]
-  finally:
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
-  for p, o in zip(procs, outs):
-    assert p.returncode == 0, o[-4000:]
+  p0, p1 = workers.run_two_processes(_PPO_WORKER, tmp_path, timeout=400)
   # Both processes end with bitwise the same parameters and normalizer ...
-  np.testing.assert_array_equal(np.load(tmp_path / "p0.npy"), np.load(tmp_path / "p1.npy"))
+  np.testing.assert_array_equal(np.load(p0), np.load(p1))
   # ... learned from different envs: each process stepped its own.
-  g0, g1 = np.load(tmp_path / "p0.npy.goals.npy"), np.load(tmp_path / "p1.npy.goals.npy")
+  g0, g1 = np.load(str(p0) + ".goals.npy"), np.load(str(p1) + ".goals.npy")
   assert not np.allclose(g0, g1)
 
 
 def test_sac_two_local_devices(tmp_path):
-  res = subprocess.run([sys.executable, "-c", _SAC_WORKER],
-                       env=_worker_env(tmp_path / "unused", 2), capture_output=True, text=True,
-                       timeout=400)
-  assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+  workers.run_local(_SAC_WORKER, tmp_path / "unused", devices=2, timeout=400)

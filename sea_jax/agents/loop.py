@@ -10,6 +10,8 @@ Public API:
   `Trainer`: the contract.
   `run_chunks(trainer, rng, progress_fn, start) -> (state, metrics)`.
   `evaluation_metrics(result)`: TASK_SPEC's evaluation as scalar metrics.
+  `task_spec_evaluation(eval_env, make_policy, num_episodes, seed)`: `evaluate_params` from it.
+  `episode_metrics(num_episodes, sums)`: a chunk's per-episode training metrics over devices.
   `full_length_env(env)`: the task's full-length env for that evaluation.
 """
 
@@ -85,6 +87,33 @@ def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
       "eval/peak_torque_max": jnp.max(result.peak_torque),
       "eval/blowups": jnp.sum(result.blowups),
   }
+
+
+def task_spec_evaluation(eval_env: Env, make_policy: Callable[..., Policy], num_episodes: int,
+                         seed: int) -> Callable[[Any], dict[str, jax.Array]]:
+  """`evaluate_params(params) -> metrics`: TASK_SPEC's evaluation (`evaluation_metrics`) of the
+  deterministic `make_policy(params)` on `num_episodes` episodes of `eval_env` from `seed`."""
+  def evaluate_params(params):
+    policy = evaluation.obs_policy(make_policy(params, deterministic=True))
+    return evaluation_metrics(evaluation.evaluate(eval_env, policy, num_episodes=num_episodes,
+                                                  seed=seed))
+  return evaluate_params
+
+
+def episode_metrics(num_episodes: jax.Array, sums: Mapping[str, jax.Array]
+                    ) -> dict[str, jax.Array]:
+  """A chunk's per-episode training metrics from one device's counts, inside `shard_map`:
+  `train/episode_<k>` (mean over the episodes that ended on all devices) and `train/episodes`.
+
+  Args:
+    num_episodes: episodes that ended on this device (any shape; summed).
+    sums: per metric, the sums of those episodes' values on this device (any shape; summed).
+  """
+  total = jax.lax.psum(jnp.sum(num_episodes), parallel.AXIS)
+  sums = jax.lax.psum(jax.tree.map(jnp.sum, dict(sums)), parallel.AXIS)
+  metrics = {f"train/episode_{k}": v / jnp.maximum(total, 1.0) for k, v in sums.items()}
+  metrics["train/episodes"] = total
+  return metrics
 
 
 def full_length_env(env: Env) -> Env:

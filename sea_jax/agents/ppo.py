@@ -474,10 +474,7 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
 
   def local_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
     ts, m = jax.lax.scan(iteration, ts, None, length=config.iterations_per_chunk)
-    num_episodes = jax.lax.psum(jnp.sum(m["num_episodes"]), AXIS)
-    sums = jax.lax.psum(jax.tree.map(jnp.sum, m["episodes"]), AXIS)
-    metrics = {f"train/episode_{k}": v / jnp.maximum(num_episodes, 1.0) for k, v in sums.items()}
-    metrics["train/episodes"] = num_episodes
+    metrics = loop.episode_metrics(m["num_episodes"], m["episodes"])
     metrics.update({f"train/{k}": jax.lax.pmean(jnp.mean(v), AXIS)
                     for k, v in m["loss"].items()})
     metrics["train/iterations"] = ts.iterations
@@ -487,10 +484,8 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
   def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
     return inference_fn((params[0], params[1]), deterministic=deterministic)
 
-  def evaluate_params(params: PolicyParams) -> dict[str, jax.Array]:
-    policy = evaluation.obs_policy(make_policy(params, deterministic=True))
-    return loop.evaluation_metrics(evaluation.evaluate(
-        eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed))
+  evaluate_params = loop.task_spec_evaluation(eval_env, make_policy, config.eval_episodes,
+                                              config.eval_seed)
 
   def evaluate(ts: TrainState, rng: Optional[jax.Array] = None) -> dict[str, jax.Array]:
     del rng  # TASK_SPEC's episodes come from config.eval_seed
@@ -606,12 +601,11 @@ def train_brax(
   nets_for_eval = make_networks(config, env.observation_size, env.action_size)
   inference_fn = ppo_networks.make_inference_fn(nets_for_eval)
 
-  def evaluate_params(params):
-    policy = evaluation.obs_policy(inference_fn((params[0], params[1]), deterministic=True))
-    return loop.evaluation_metrics(evaluation.evaluate(
-        eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed))
+  def policy_of(params, deterministic=True):  # Brax's params: (normalizer, policy, value)
+    return inference_fn((params[0], params[1]), deterministic=deterministic)
 
-  evaluate_jit = jax.jit(evaluate_params)
+  evaluate_jit = jax.jit(loop.task_spec_evaluation(eval_env, policy_of, config.eval_episodes,
+                                                   config.eval_seed))
   latest: dict[str, Any] = {}
   history: list[dict[str, float]] = []
 

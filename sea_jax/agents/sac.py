@@ -403,10 +403,7 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
 
   def local_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
     ts, m = jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
-    num_episodes = jax.lax.psum(jnp.sum(m["num_episodes"]), AXIS)
-    sums = jax.lax.psum(jax.tree.map(jnp.sum, m["episodes"]), AXIS)
-    metrics = {f"train/episode_{k}": v / jnp.maximum(num_episodes, 1.0) for k, v in sums.items()}
-    metrics["train/episodes"] = num_episodes
+    metrics = loop.episode_metrics(m["num_episodes"], m["episodes"])
     learning = m["learning"]
     for k in learn_keys:
       metrics[f"train/{k}"] = jnp.sum(m[k] * learning) / jnp.maximum(jnp.sum(learning), 1.0)
@@ -418,10 +415,8 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
   def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
     return inference_fn((params[0], params[1]), deterministic=deterministic)
 
-  def evaluate_params(params: PolicyParams) -> dict[str, jax.Array]:
-    policy = evaluation.obs_policy(make_policy(params, deterministic=True))
-    return loop.evaluation_metrics(evaluation.evaluate(
-        eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed))
+  evaluate_params = loop.task_spec_evaluation(eval_env, make_policy, config.eval_episodes,
+                                              config.eval_seed)
 
   def evaluate(ts: TrainState, rng: Optional[jax.Array] = None) -> dict[str, jax.Array]:
     del rng  # TASK_SPEC's episodes come from config.eval_seed
@@ -525,9 +520,8 @@ def train_brax(
   make_policy, params, metrics = brax_sac.train(**kwargs)
   nets = make_networks(config, env.observation_size, env.action_size)
   inference_fn = sac_networks.make_inference_fn(nets)
-  policy = evaluation.obs_policy(inference_fn(params, deterministic=True))
-  final = jax.jit(lambda: loop.evaluation_metrics(evaluation.evaluate(
-      eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed)))()
+  final = jax.jit(loop.task_spec_evaluation(eval_env, inference_fn, config.eval_episodes,
+                                            config.eval_seed))(params)
   metrics = {k: float(v) for k, v in metrics.items()}
   metrics.update({k: float(v) for k, v in parallel.to_host(final).items()})
   return make_policy, params, metrics

@@ -1,0 +1,50 @@
+"""Running a test's worker script in fresh Python processes (several devices, several processes).
+
+The device count is fixed when JAX starts (`XLA_FLAGS=--xla_force_host_platform_device_count`) and
+`jax.distributed.initialize` runs once per process, so multi-device tests run their code as
+`python -c WORKER [process_id port]` and read back what it saved to `$OUT`.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+
+def worker_env(out: os.PathLike | str, devices: int) -> dict[str, str]:
+  """The environment of a worker: CPU only, `devices` local devices, `OUT` the file it writes."""
+  env = dict(os.environ, OUT=str(out), JAX_PLATFORMS="cpu")
+  env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+  return env
+
+
+def run_local(code: str, out: os.PathLike | str, devices: int, timeout: float) -> None:
+  """Runs `code` in one process with `devices` local devices; fails the test if it fails."""
+  res = subprocess.run([sys.executable, "-c", code], env=worker_env(out, devices),
+                       capture_output=True, text=True, timeout=timeout)
+  assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+
+
+def run_two_processes(code: str, out_dir: pathlib.Path, timeout: float) -> list[pathlib.Path]:
+  """Runs `code` as processes 0 and 1 of a `jax.distributed` job on 127.0.0.1 (one device each,
+  argv: process id, port); fails the test if either fails. Returns their `OUT` files."""
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  outs = [out_dir / f"p{i}.npy" for i in range(2)]
+  procs = [subprocess.Popen([sys.executable, "-c", code, str(i), str(port)],
+                            env=worker_env(outs[i], 1), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+           for i in range(2)]
+  try:
+    logs = [p.communicate(timeout=timeout)[0] for p in procs]
+  finally:
+    for p in procs:
+      if p.poll() is None:
+        p.kill()
+  for p, log in zip(procs, logs):
+    assert p.returncode == 0, log[-4000:]
+  return outs
