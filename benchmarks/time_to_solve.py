@@ -86,9 +86,9 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   `overrides` (`--set FIELD=VALUE`) applied last.
 
   PPO and SAC: the modules' defaults (tuned on `reach` in position mode); on `seed` in torque
-  mode, PPO holds each torque for 5 control steps instead of 20 and SAC aims at a higher entropy
-  (`sac.TORQUE_MODE_TARGET_ENTROPY`, 0 instead of -3). DDPG and TD3: the DDPG module's
-  `SEA_SETTINGS`.
+  mode, PPO holds each torque for 5 control steps instead of 20 (SAC's default target entropy
+  follows the action mode by itself, `sac.default_target_entropy`). DDPG and TD3: the DDPG
+  module's `SEA_SETTINGS`.
   """
   long = dict(num_timesteps=200_000_000)
   if agent in ("ppo", "ppo_brax"):
@@ -99,10 +99,7 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
       config = ppo.PPOConfig(**long)
   elif agent == "sac":
     from sea_jax.agents import sac
-    if ACTION_MODES[task] == "torque":
-      config = sac.SACConfig(target_entropy=sac.TORQUE_MODE_TARGET_ENTROPY, **long)
-    else:
-      config = sac.SACConfig(**long)
+    config = sac.SACConfig(**long)
   else:
     from sea_jax.agents import ddpg
     config = ddpg.DDPGConfig(**{**ddpg.SEA_SETTINGS, "td3": agent == "td3", **long})

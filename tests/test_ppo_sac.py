@@ -77,6 +77,13 @@ def test_brax_kwargs_give_one_rollout_per_training_step():
   assert kwargs["batch_size"] * kwargs["num_minibatches"] == kwargs["num_envs"] == 256
 
 
+def test_sac_target_entropy_follows_the_action_mode():
+  # Torque commands need more exploration than link-angle references (see sac.SACConfig).
+  assert sac.default_target_entropy(cheap_env(action_mode="torque")) == 0.0
+  assert sac.default_target_entropy(cheap_env(action_mode="position")) == -3.0
+  assert sac.default_target_entropy(probe_envs.PointMass(episode_length=5)) == -1.0
+
+
 def test_evaluation_env_has_the_task_length_even_when_training_is_shorter():
   short = cheap_env(episode_length=50)
   assert short.episode_length == 50

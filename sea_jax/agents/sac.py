@@ -69,25 +69,34 @@ ProgressFn = loop.ProgressFn
 
 
 TORQUE_MODE_TARGET_ENTROPY = 0.0
-"""`target_entropy` that learned `seed` in torque mode (solved in 168 s): the default -3 lets
-the policy settle early near the start pose (final errors of 1-3 rad after 25 M env steps), so
-torque commands need more exploration than the link-angle references of position mode, where a
-target of 0 plateaued at about 70% success on `reach`."""
+"""The default `target_entropy` on a `SeaEnv` in torque mode; it learned `seed` (solved in 171 s
+and, with another training seed, 133 s). The position-mode default, `-action_size`, lets a torque
+policy settle early near the start pose (0% and final errors of 1-3 rad after 25 M env steps):
+torque commands need more exploration than link-angle references, where a target of 0 plateaued
+at about 70% success on `reach`."""
+
+
+def default_target_entropy(env: Env) -> float:
+  """`target_entropy` when the config leaves it None: `TORQUE_MODE_TARGET_ENTROPY` on a `SeaEnv`
+  in torque mode, otherwise the SAC paper's `-action_size`."""
+  if getattr(getattr(env, "config", None), "action_mode", None) == "torque":
+    return TORQUE_MODE_TARGET_ENTROPY
+  return -float(env.action_size)
 
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
   """Settings of a SAC run, validated on construction.
 
-  The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in 77 s,
-  4.8 M env steps, 100% success, with `benchmarks/time_to_solve.py`). They are DDPG's `SEA_SETTINGS` where the
-  two share a meaning: each action is held for 5 control steps (`action_repeat=5`, 20 Hz
+  The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in 77 s, 4.8 M
+  env steps, 100% success, with `benchmarks/time_to_solve.py`) and `seed` in torque mode (171 s).
+  They are DDPG's `SEA_SETTINGS` where the two share a meaning: each action is held for 5 control steps (`action_repeat=5`, 20 Hz
   decisions), 128 envs, 2 gradient steps per vectorized step (one per 320 env steps), a discount
   of 0.95 per transition (about a second), step size 1e-3, 128-unit networks, and the SAC paper's
   target entropy `-action_size` (Brax's `-0.5 * action_size` keeps the policy too wide for the
   success test's 0.05 rad). The previous defaults (64 envs, `action_repeat=10`, 8 gradient steps
   per vectorized step, Brax's target entropy) reached about 60% on `reach` in 5 minutes. In
-  torque mode use `target_entropy=TORQUE_MODE_TARGET_ENTROPY` (0): with it SAC solved `seed`.
+  torque mode the target entropy is 0 by default (`default_target_entropy`).
 
   Env-step counts count single-env control steps (one vectorized step of `num_envs` envs with
   `action_repeat` is `num_envs * action_repeat` env steps). `num_envs`, `batch_size` and
@@ -121,8 +130,9 @@ class SACConfig:
   discounting: float = 0.95
   """Discount factor gamma per transition (per `action_repeat` control steps), in [0, 1)."""
   target_entropy: Optional[float] = None
-  """Entropy the temperature is tuned toward, nats; None: the SAC paper's `-action_size` (-3
-  here; Brax's `sac.train` uses `-0.5 * action_size`)."""
+  """Entropy the temperature is tuned toward, nats; None: `default_target_entropy(env)`, the SAC
+  paper's `-action_size` (-3 here), or `TORQUE_MODE_TARGET_ENTROPY` (0) on a `SeaEnv` in torque
+  mode (Brax's `sac.train` uses `-0.5 * action_size`)."""
   tau: float = 0.01
   """Target-critic soft-update rate (Q' <- tau Q + (1 - tau) Q'), in (0, 1]."""
   reward_scaling: float = 1.0
@@ -313,7 +323,8 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
   q_opt = optax.adam(config.learning_rate)
   alpha_opt = optax.adam(config.alpha_learning_rate)
   # Brax's losses use `action_size` only for the target entropy, -0.5 * action_size.
-  target_entropy = -action_size if config.target_entropy is None else config.target_entropy
+  target_entropy = (default_target_entropy(env) if config.target_entropy is None
+                    else config.target_entropy)
   entropy_size = -2.0 * target_entropy
   alpha_loss, critic_loss, actor_loss = sac_losses.make_losses(
       nets, reward_scaling=config.reward_scaling, discounting=config.discounting,
