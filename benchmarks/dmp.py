@@ -1,4 +1,4 @@
-"""Benchmark of sea_jax.dmp: fit time, and rollouts per second for batches of DMPs.
+"""Benchmark of sea_jax.control.dmp: fit time, and rollouts per second for batches of DMPs.
 
 Each DMP has 3 DOF and 30 basis functions and is rolled out for 1 s at 1 ms (1001 samples of
 phase, position, velocity and acceleration). Every DMP in a batch has its own weights, goal and
@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from sea_jax import dmp
+from sea_jax.control.classical import dmp
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,7 @@ time. Rows (`--backends`):
 - `mjx-naive`: `jit(vmap(scan of 10 mjx.step))`, float32, the model as compiled.
 - `mjx`: the same with the settings that measured fastest without changing the arm's physics
   (see `MJX_SETTINGS` and `--experiments`).
-- `fused`: `jit(vmap(scan of 10 fused.step))` (sea_jax.fused), float32.
+- `fused`: `jit(vmap(scan of 10 fused.step))` (sea_jax.sim.fused), float32.
 - `env-mjx`, `env-fused`: `jit(vmap(SeaEnv.step))` with the default EnvConfig (position actions
   through the internal PD, rewards, metrics) on each backend.
 
@@ -40,8 +40,8 @@ import mujoco.rollout
 import numpy as np
 import tyro
 
-from sea_jax import fused
-from sea_jax import model as model_lib
+from sea_jax.sim import fused
+from sea_jax.sim import model as model_lib
 
 BACKENDS = ("native", "mjx-naive", "mjx", "fused", "env-mjx", "env-fused")
 SUBSTEPS = 10  # physics steps per control step, as TASK_SPEC's env
@@ -253,7 +253,7 @@ def bench_fused(arm: model_lib.ArmConfig, n: int, cfg: BenchConfig, substeps: in
 
 
 def bench_env(backend: str, n: int, cfg: BenchConfig) -> dict:
-  from sea_jax import env  # pylint: disable=g-import-not-at-top
+  from sea_jax.envs import env  # pylint: disable=g-import-not-at-top
 
   e = env.SeaEnv(env.EnvConfig(backend=backend))
   state = jax.jit(jax.vmap(e.reset))(jax.random.split(jax.random.PRNGKey(0), n))
@@ -368,7 +368,7 @@ def main(cfg: BenchConfig) -> None:
             "substeps": SUBSTEPS, "timestep": m.opt.timestep, "rows": [], "skipped": []}
   env_ok = True
   try:
-    from sea_jax import env as _  # noqa: F401  pylint: disable=g-import-not-at-top
+    from sea_jax.envs import env as _  # noqa: F401  pylint: disable=g-import-not-at-top
   except ImportError as e:  # the env is another issue's; benchmark it when present
     env_ok = False
     result["skipped"].append(f"env rows: {e}")

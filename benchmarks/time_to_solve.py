@@ -23,7 +23,7 @@ timed part, and both results are in the JSON (`mjx_check`).
 
 Every learner runs the same host loop here, on its module's `make_trainer(config, env)`
 functions: `init`, then the training chunk compiled ahead of time (its compile time is a
-column of the table), then chunks, with TASK_SPEC's evaluation (`sea_jax.evaluation.evaluate`
+column of the table), then chunks, with TASK_SPEC's evaluation (`sea_jax.envs.evaluation.evaluate`
 on the task's full-length env, compiled once) whenever `--eval-interval` seconds of training
 have passed since the last one. Evaluations count in the time, like everything else. The run
 stops at the first solving evaluation or at the cap (an evaluation that starts before the cap
@@ -31,7 +31,7 @@ is finished and counted only if it ends before the cap). `ppo_brax` (not in the 
 runs Brax's own `ppo.train` loop (`sea_jax.agents.ppo.train_brax`) for comparison; its
 evaluation points are Brax's `num_evals`, and its compile time is not separable.
 
-The classical row is `sea_jax.control.make_classical_policy` (Tomei's PD with a quintic
+The classical row is `sea_jax.envs.baselines.make_classical_policy` (Tomei's PD with a quintic
 reference), evaluated the same way: the reference a learned controller is measured against.
 
 XLA's persistent compilation cache is switched off in the runs, so compile times are real.
@@ -59,7 +59,7 @@ AGENTS = ("ppo", "sac", "ddpg", "td3")
 OPTIONAL_AGENTS = ("ppo_brax",)
 TASKS = ("seed", "reach")
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
-SOLVE_RATE = 0.9  # TASK_SPEC (sea_jax.evaluation.SOLVE_RATE; not imported here, see main)
+SOLVE_RATE = 0.9  # TASK_SPEC (sea_jax.envs.evaluation.SOLVE_RATE; not imported here, see main)
 
 # --------------------------------------------------------------------------------------------
 # Agent settings per task. Everything not named here is the module's default.
@@ -76,7 +76,7 @@ always drives position mode (it is a reference generator for the env's internal 
 def env_config(agent: str, task: str, backend: str):
   """The env of a run: TASK_SPEC's task in the action mode of `ACTION_MODES` (position mode for
   the classical controller)."""
-  from sea_jax import env as env_lib
+  from sea_jax.envs import env as env_lib
   mode = "position" if agent == "classical" else ACTION_MODES[task]
   return env_lib.EnvConfig(task=task, action_mode=mode, backend=backend)
 
@@ -174,8 +174,8 @@ def worker(args: argparse.Namespace) -> None:
   import jax
   jax.config.update("jax_compilation_cache_dir", None)  # real compile times
   import numpy as np
-  from sea_jax import env as env_lib
-  from sea_jax import evaluation
+  from sea_jax.envs import env as env_lib
+  from sea_jax.envs import evaluation
   curve.set(imported_s=curve.now(), jax_version=jax.__version__,
             device=str(jax.devices()[0].device_kind), num_devices=jax.device_count())
 
@@ -264,9 +264,10 @@ def worker(args: argparse.Namespace) -> None:
 
 def _classical(curve: Curve, task_env) -> None:
   import jax
-  from sea_jax import control, evaluation
-  from sea_jax import env as env_lib
-  policy = evaluation.state_policy(control.make_classical_policy(task_env))
+  from sea_jax.envs import baselines
+  from sea_jax.envs import evaluation
+  from sea_jax.envs import env as env_lib
+  policy = evaluation.state_policy(baselines.make_classical_policy(task_env))
   t0 = curve.now()
   s = jax.jit(lambda: evaluation.evaluate(task_env, policy))().summary()
   curve.add(wall_s=curve.now(), env_steps=0, eval_s=curve.now() - t0,
@@ -276,7 +277,7 @@ def _classical(curve: Curve, task_env) -> None:
   curve.set(finished_s=curve.now())
   if task_env.config.backend != "mjx":
     mjx_env = env_lib.SeaEnv(dataclasses.replace(task_env.config, backend="mjx"))
-    policy = evaluation.state_policy(control.make_classical_policy(mjx_env))
+    policy = evaluation.state_policy(baselines.make_classical_policy(mjx_env))
     s = jax.jit(lambda: evaluation.evaluate(mjx_env, policy))().summary()
     curve.set(mjx_check={"backend": "mjx", "success_rate": s["success_rate"],
                          "final_error_median": s["final_error_median"]})

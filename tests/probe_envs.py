@@ -2,7 +2,7 @@
 
 Each is an unbatched `brax.envs.base.Env` with actions in [-1, 1] and an `episode_length`
 attribute (the time limit, which the learner's auto-reset applies); none sets `done` at the time
-limit itself, as `sea_jax.env.SeaEnv` does not.
+limit itself, as `sea_jax.envs.env.SeaEnv` does not.
 """
 
 from __future__ import annotations

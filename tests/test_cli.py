@@ -22,7 +22,9 @@ import jax
 import numpy as np
 import pytest
 
-from sea_jax import cli, render, runs
+from sea_jax.app import cli, runs
+
+from sea_jax.sim import render
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
@@ -188,7 +190,7 @@ def test_ctrl_c_writes_a_checkpoint_and_exits_130(runs_dir, capsys):
   argv = [a if a != "320" else "1000000" for a in DDPG]  # far more chunks than it will run
   argv[argv.index("--ddpg.eval-every") + 1] = "0"
   proc = subprocess.Popen(
-      [sys.executable, "-m", "sea_jax.cli", *argv, "--runs-dir", str(runs_dir), "--name", name],
+      [sys.executable, "-m", "sea_jax.app.cli", *argv, "--runs-dir", str(runs_dir), "--name", name],
       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_subprocess_env(), cwd=REPO)
   metrics = runs_dir / name / runs.METRICS_FILE
   try:
@@ -405,7 +407,7 @@ def test_subprocess_errors_and_missing_gl_backend(ddpg_run):
   """The real process: exit code 2 and one line, no traceback; and without any OpenGL backend
   (`MUJOCO_GL=osmesa` where OSMesa is absent) `render` says what to install."""
   env = _subprocess_env()
-  proc = subprocess.run([sys.executable, "-m", "sea_jax.cli", "train", "--bogus"], env=env,
+  proc = subprocess.run([sys.executable, "-m", "sea_jax.app.cli", "train", "--bogus"], env=env,
                         capture_output=True, text=True, timeout=120, cwd=REPO)
   assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
   assert proc.stderr.startswith("sea-jax train: error: unrecognized options: --bogus")
@@ -415,14 +417,14 @@ def test_subprocess_errors_and_missing_gl_backend(ddpg_run):
                          capture_output=True, text=True, timeout=120, cwd=REPO)
   if probe.stdout.strip() != "False":
     pytest.skip("OSMesa is installed here, so MUJOCO_GL=osmesa does not simulate a missing backend")
-  proc = subprocess.run([sys.executable, "-m", "sea_jax.cli", "render", str(ddpg_run)], env=env,
+  proc = subprocess.run([sys.executable, "-m", "sea_jax.app.cli", "render", str(ddpg_run)], env=env,
                         capture_output=True, text=True, timeout=120, cwd=REPO)
   assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
   assert "no OpenGL backend" in proc.stderr and "apt-get install libegl1" in proc.stderr
 
 
 # --------------------------------------------------------------------------------------------
-# Run-directory pieces (sea_jax.runs)
+# Run-directory pieces (sea_jax.app.runs)
 # --------------------------------------------------------------------------------------------
 
 
@@ -454,7 +456,8 @@ def test_checkpoint_round_trip_keeps_every_leaf_and_refuses_another_structure(tm
 
 
 def test_configs_round_trip_through_json():
-  from sea_jax import env as env_lib, model
+  from sea_jax.envs import env as env_lib
+  from sea_jax.sim import model
   from sea_jax.agents import ddpg
   env = env_lib.EnvConfig(task="seed", episode_length=30, arm=model.ArmConfig(
       stiffness=(400.0, 500.0, 600.0), rotor_inertia=((1.0, 1.0, 1.0),) * 3))

@@ -264,7 +264,7 @@ def test_train_learns_point_mass(td3):
 
 
 def test_learns_sea_reach_in_position_mode():
-  env_lib = pytest.importorskip("sea_jax.env")
+  env_lib = pytest.importorskip("sea_jax.envs.env")
   # reach in position mode, 1 s episodes: the actor must map the goal in the observation to the
   # link-angle reference (a = goal / half-width scores about -58; zero references -124).
   # Actions held for 5 control steps: at 100 Hz a single action barely moves the elastic arm,

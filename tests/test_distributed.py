@@ -19,7 +19,7 @@ _PPO_WORKER = textwrap.dedent("""
       jax.distributed.initialize(f"127.0.0.1:{sys.argv[2]}", num_processes=2,
                                  process_id=int(sys.argv[1]))
     import numpy as np
-    from sea_jax import env as env_lib
+    from sea_jax.envs import env as env_lib
     from sea_jax.agents import parallel, ppo
     parallel.connect_processes()  # before the compilations, which may take the processes unequally long
     assert jax.device_count() == 2, jax.devices()
@@ -60,7 +60,7 @@ _PPO_WORKER = textwrap.dedent("""
 _SAC_WORKER = textwrap.dedent("""
     import jax
     import numpy as np
-    from sea_jax import env as env_lib
+    from sea_jax.envs import env as env_lib
     from sea_jax.agents import sac
     assert jax.device_count() == 2, jax.devices()
     env = env_lib.SeaEnv(env_lib.EnvConfig(episode_length=6, backend="fused"))

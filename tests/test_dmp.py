@@ -1,4 +1,4 @@
-"""Tests of sea_jax.dmp: fitting, rollout, scaling, batching, gradients, feedback law, file I/O.
+"""Tests of sea_jax.control.dmp: fitting, rollout, scaling, batching, gradients, feedback law, file I/O.
 
 The references are independent of the library: a plain NumPy float64 loop of the same discrete
 equations, a fine RK4 integration of the continuous equations, central finite differences, and the
@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sea_jax import dmp
+from sea_jax.control import dmp
 
 T = 1.0  # demonstration duration, s
 DT = 1e-3  # rollout and demonstration step, s

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sea_jax import dynamics, model
+from sea_jax.sim import dynamics, model
 
 # Tolerances, named once.
 GRAVITY_ATOL = 1e-4  # Nm, g(q) against MuJoCo's qfrc_bias at rest (float32)

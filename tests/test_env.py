@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from sea_jax import dynamics, env as env_lib, model, randomization, wrappers
+from sea_jax.sim import dynamics, model
+
+from sea_jax.envs import env as env_lib, randomization, wrappers
 
 MJX_NATIVE_ATOL = 2e-3  # rad: float32 MJX against float64 mj_step over 1 s under torque
 SPRING_ATOL = 1e-3  # Nm: applied spring torque against dynamics.spring_torque (float32)

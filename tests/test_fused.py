@@ -21,8 +21,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from sea_jax import fused
-from sea_jax import model as sea_model
+from sea_jax.sim import fused
+from sea_jax.sim import model as sea_model
 
 MODEL_DIR = pathlib.Path(__file__).parent / "models"
 

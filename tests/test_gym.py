@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from sea_jax import env as env_lib
-from sea_jax import gym as sea_gym
-from sea_jax import render
+from sea_jax.envs import env as env_lib
+from sea_jax.envs import gym as sea_gym
+from sea_jax.sim import render
 
 FAST = dict(backend="fused")  # the elementwise backend compiles faster; same Gymnasium contract
 # Gymnasium's checker nudges every unbounded Box; the SEA observation is unbounded by nature

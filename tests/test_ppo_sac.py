@@ -14,9 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sea_jax import env as env_lib
-from sea_jax import evaluation
-from sea_jax import model
+from sea_jax.envs import env as env_lib
+from sea_jax.envs import evaluation
+from sea_jax.sim import model
 from sea_jax.agents import loop
 from sea_jax.agents import ppo
 from sea_jax.agents import sac

@@ -4,7 +4,7 @@ written and read back; frame timing; clear errors."""
 import numpy as np
 import pytest
 
-from sea_jax import model, render
+from sea_jax.sim import model, render
 
 PROBLEM = render.backend_problem()
 needs_gl = pytest.mark.skipif(PROBLEM is not None,
@@ -17,7 +17,7 @@ def mj_model():
 
 
 def _poses(m, n=3):
-  from sea_jax.model import ArmIndex
+  from sea_jax.sim.model import ArmIndex
   idx = ArmIndex.from_model(m)
   qpos = np.zeros((n, m.nq))
   for i, q in enumerate(np.linspace([0.0, -0.3, 0.4], [2.0, 0.9, -1.2], n)):

@@ -571,10 +571,10 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
   `eval/episode_<m>` for each env metric `m` summed over the episode (on the SEA env, whose
   `success` is set at the last step only, `eval/episode_success` is TASK_SPEC's success rate).
   Any Brax env works here; TASK_SPEC's own evaluation of a `SeaEnv` policy is
-  `sea_jax.evaluation.evaluate` (what the CLI and the benchmarks run). `evaluate_params` is
+  `sea_jax.envs.evaluation.evaluate` (what the CLI and the benchmarks run). `evaluate_params` is
   `evaluate` from host parameters with `config.eval_seed`. `make_policy(params,
   deterministic=True)` answers every call: trained with `action_repeat > 1`, it may be held for
-  that many steps, or queried on every step (as `sea_jax.evaluation.evaluate` does; on `reach`
+  that many steps, or queried on every step (as `sea_jax.envs.evaluation.evaluate` does; on `reach`
   that scored as well as holding); not deterministic adds Gaussian noise of std `noise_std`.
 
   Args:

@@ -28,7 +28,8 @@ import numpy as np
 from brax.envs.base import Env
 from jax.sharding import Mesh
 
-from sea_jax import evaluation
+from sea_jax.envs import env as env_lib
+from sea_jax.envs import evaluation
 from sea_jax.agents import parallel
 
 Policy = Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
@@ -119,8 +120,6 @@ def episode_metrics(num_episodes: jax.Array, sums: Mapping[str, jax.Array]
 def full_length_env(env: Env) -> Env:
   """The task's full-length env for TASK_SPEC's evaluation: `env` itself unless it is a `SeaEnv`
   whose config shortens the episode, in which case a copy with the task's own length."""
-  from sea_jax import env as env_lib  # the evaluation env; agents do not need it otherwise
-
   if isinstance(env, env_lib.SeaEnv) and env.config.episode_length is not None:
     return env_lib.SeaEnv(dataclasses.replace(env.config, episode_length=None))
   return env

@@ -24,7 +24,7 @@ One training iteration (Brax's `training_step`, with `batch_size * num_minibatch
 (Under the adaptive-KL schedule the statistics are updated after the SGD passes, as in Brax.)
 
 Episodes: Brax's vmap and episode wrappers with sea_jax's fresh auto-reset
-(`sea_jax.wrappers.wrap_for_training`); the time limit is marked as truncation, and Brax's GAE
+(`sea_jax.envs.wrappers.wrap_for_training`); the time limit is marked as truncation, and Brax's GAE
 drops the truncated step, so no advantage spans a reset. The first episodes are cut short at
 random (`stagger_episodes`), so envs do not all reset at once.
 
@@ -37,7 +37,7 @@ key and counters are replicated and stay identical because gradients are average
 replicated parameter would already be summed over devices, and Brax's `pmean` would then see a
 sum instead of a mean).
 
-Evaluation is TASK_SPEC's: `sea_jax.evaluation.evaluate`, the deterministic policy on 256 full
+Evaluation is TASK_SPEC's: `sea_jax.envs.evaluation.evaluate`, the deterministic policy on 256 full
 episodes of the task from the fixed evaluation seed, on the task's full-length env even where
 training uses shorter episodes.
 
@@ -71,8 +71,8 @@ from brax.training.agents.ppo import optimizer as ppo_optimizer
 from flax import struct
 from jax.sharding import PartitionSpec as P
 
-from sea_jax import evaluation
-from sea_jax import wrappers
+from sea_jax.envs import evaluation
+from sea_jax.envs import wrappers
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
@@ -576,7 +576,7 @@ def train_brax(
 ) -> tuple[Callable[..., Policy], tuple[Any, Any, Any], dict[str, float]]:
   """Trains with Brax's own loop, `brax.training.agents.ppo.train.train`, from `config`.
 
-  Brax's evaluator is replaced by TASK_SPEC's (`sea_jax.evaluation.evaluate` on the full-length
+  Brax's evaluator is replaced by TASK_SPEC's (`sea_jax.envs.evaluation.evaluate` on the full-length
   task env, from Brax's `policy_params_fn` hook), so its metrics read like `train`'s. Brax's loop
   evaluates `num_evals` times, at steps it chooses from `num_timesteps`; here `num_evals` is the
   number of chunks `train` would evaluate after. `stop_success_rate` is not supported (Brax's
@@ -585,7 +585,7 @@ def train_brax(
 
   Args:
     config: the run's settings.
-    env: an unbatched Brax env (a `SeaEnv`); wrapped by `sea_jax.wrappers.wrap_for_training`.
+    env: an unbatched Brax env (a `SeaEnv`); wrapped by `sea_jax.envs.wrappers.wrap_for_training`.
     progress_fn: `progress_fn(env_steps, metrics)` after every evaluation, metrics as floats:
       `eval/...` (TASK_SPEC's), Brax's `training/...`, `walltime`.
     eval_env: the `SeaEnv` to evaluate on (default: `env` at the task's full episode length).

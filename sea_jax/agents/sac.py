@@ -26,7 +26,7 @@ critic loss masks the truncated transition, whose next observation is the reset 
 Data parallel as `sea_jax.agents.ppo` (`sea_jax.agents.parallel`: a global `TrainState` on a
 1-D device mesh, `shard_map` with Brax's pmap semantics): envs and replay buffers are sharded,
 the rest replicated.
-Evaluation is TASK_SPEC's (`sea_jax.evaluation.evaluate` on the full-length task env).
+Evaluation is TASK_SPEC's (`sea_jax.envs.evaluation.evaluate` on the full-length task env).
 
 Public API:
   `SACConfig`: settings.
@@ -56,8 +56,8 @@ from brax.training.agents.sac import networks as sac_networks
 from flax import struct
 from jax.sharding import PartitionSpec as P
 
-from sea_jax import evaluation
-from sea_jax import wrappers
+from sea_jax.envs import evaluation
+from sea_jax.envs import wrappers
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
@@ -498,7 +498,7 @@ def train_brax(
 
   Args:
     config: the run's settings (`num_evals` is derived from `eval_every`).
-    env: an unbatched Brax env (a `SeaEnv`); wrapped by `sea_jax.wrappers.wrap_for_training`.
+    env: an unbatched Brax env (a `SeaEnv`); wrapped by `sea_jax.envs.wrappers.wrap_for_training`.
     progress_fn: Brax's `progress_fn(env_steps, metrics)` after every evaluation.
     eval_env: the `SeaEnv` to evaluate on (default: `env` at the task's full episode length).
     **overrides: further keyword arguments for Brax's `sac.train` (they win over `config`).

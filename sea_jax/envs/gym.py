@@ -2,7 +2,7 @@
 JAX env (`SeaVectorEnv`), so Stable-Baselines3 and other Gymnasium tools run them unchanged.
 
     import gymnasium
-    import sea_jax.gym  # registers the ids below
+    import sea_jax.envs.gym  # registers the ids below
 
     env = gymnasium.make("sea_jax/Reach-v1")                    # or SeaGymEnv(EnvConfig(...))
     envs = gymnasium.make_vec("sea_jax/Reach-v1", num_envs=64)  # one jit(vmap) step for all
@@ -13,7 +13,7 @@ JAX env (`SeaVectorEnv`), so Stable-Baselines3 and other Gymnasium tools run the
 | `sea_jax/Seed-v1`   | `seed`           | 700 control steps|
 
 Keyword arguments of `make` are `EnvConfig` fields (`action_mode="torque"`, `backend="fused"`,
-...). Spaces: observation `Box(-inf, inf, (22,), float32)` (see `sea_jax.env`), action
+...). Spaces: observation `Box(-inf, inf, (22,), float32)` (see `sea_jax.envs.env`), action
 `Box(-1, 1, (3,), float32)`. An episode is *truncated* at the task's length (TASK_SPEC's
 episode: `info["is_success"]` on that step is TASK_SPEC's success test, the key Stable-Baselines3
 logs as its success rate) and *terminated* only by a physics blow-up. Seeding follows Gymnasium:
@@ -30,8 +30,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Optional
 
-from sea_jax import render  # first: picks a headless OpenGL backend before mujoco loads
-
 import gymnasium
 import jax
 import jax.numpy as jnp
@@ -40,7 +38,8 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from sea_jax import env as env_lib
+from sea_jax.envs import env as env_lib
+from sea_jax.sim import render
 
 ENV_IDS = {"sea_jax/Reach-v1": "reach", "sea_jax/Seed-v1": "seed"}
 
@@ -216,8 +215,8 @@ def register_envs() -> None:
   """Registers `sea_jax/Reach-v1` and `sea_jax/Seed-v1` with Gymnasium (idempotent)."""
   for env_id, task in ENV_IDS.items():
     if env_id not in gymnasium.registry:
-      gymnasium.register(env_id, entry_point="sea_jax.gym:SeaGymEnv",
-                         vector_entry_point="sea_jax.gym:SeaVectorEnv", kwargs={"task": task},
+      gymnasium.register(env_id, entry_point="sea_jax.envs.gym:SeaGymEnv",
+                         vector_entry_point="sea_jax.envs.gym:SeaVectorEnv", kwargs={"task": task},
                          disable_env_checker=False)
 
 

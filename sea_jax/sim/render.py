@@ -1,15 +1,15 @@
 """Offscreen rendering of SEA arm episodes with MuJoCo's renderer, and writing them as GIF or MP4.
 
 `render_frames(mj_model, qpos)` replays a recorded trajectory (`qpos [T, nq]`, e.g. from
-`sea_jax.evaluation.record_episode`) through `mujoco.mj_forward` and renders each pose with
+`sea_jax.envs.evaluation.record_episode`) through `mujoco.mj_forward` and renders each pose with
 `mujoco.Renderer`; the MJCF brings the floor, the two lights and the colours (rotors orange,
 links blue and green). A translucent green sphere marks where the arm's tip is at the goal.
 
-Headless rendering needs an OpenGL backend, chosen by MuJoCo from `MUJOCO_GL` when `mujoco` is
-first imported. On a Linux machine without a display and without `MUJOCO_GL`, importing this
-module selects `MUJOCO_GL=egl` (also when mujoco was imported before it), which renders offscreen
-through Mesa's EGL (its software rasterizer included) without an X server. A `MUJOCO_GL` the user
-set is left alone. Where no backend can be loaded, `RenderError` says what to install.
+Headless rendering needs an OpenGL backend, which MuJoCo reads from `MUJOCO_GL`. Importing this
+module changes nothing; making a renderer (`make_renderer`, `FrameRenderer`, `render_frames`) on a
+Linux machine without a display and without `MUJOCO_GL` first selects `MUJOCO_GL=egl`
+(`choose_gl_backend`), which renders offscreen through Mesa's EGL (its software rasterizer
+included) without an X server. A `MUJOCO_GL` the user set is left alone. Where no backend can be loaded, `RenderError` says what to install.
 """
 
 from __future__ import annotations
@@ -20,24 +20,10 @@ import pathlib
 import sys
 from typing import Optional, Sequence
 
-_HEADLESS = (sys.platform.startswith("linux") and not os.environ.get("DISPLAY")
-             and not os.environ.get("WAYLAND_DISPLAY") and "MUJOCO_GL" not in os.environ)
-_MUJOCO_LOADED = "mujoco" in sys.modules
-if _HEADLESS:
-  os.environ["MUJOCO_GL"] = "egl"
+import mujoco
+import numpy as np
 
-import mujoco  # noqa: E402  (after choosing the GL backend)
-import numpy as np  # noqa: E402
-
-if _HEADLESS and _MUJOCO_LOADED:
-  # mujoco was imported first and chose GLFW, which needs a display; its renderer looks the
-  # context class up in this module at each construction, so re-evaluating it switches to EGL.
-  try:
-    import importlib
-    from mujoco.rendering.classic import gl_context as _gl_context
-    importlib.reload(_gl_context)
-  except Exception:  # an other mujoco layout: make_renderer's error then says what to set
-    pass
+from sea_jax.sim import model as model_lib
 
 GOAL_RGBA = (0.15, 0.85, 0.3, 0.45)
 INSTALL_HINT = (
@@ -60,6 +46,28 @@ class Camera:
   elevation: float = -12.0
 
 
+def choose_gl_backend() -> str:
+  """Selects `MUJOCO_GL=egl` on a Linux machine without a display where `MUJOCO_GL` is unset, and
+  returns the backend in use. Not pure: sets the environment variable; called when a renderer is
+  made, never at import.
+
+  MuJoCo's renderer looks its GL context class up in `mujoco.rendering.classic.gl_context` at each
+  construction, and that module chose it from `MUJOCO_GL` when it was imported; re-evaluating it
+  after the variable changed switches to EGL.
+  """
+  headless = (sys.platform.startswith("linux") and not os.environ.get("DISPLAY")
+              and not os.environ.get("WAYLAND_DISPLAY") and "MUJOCO_GL" not in os.environ)
+  if headless:
+    os.environ["MUJOCO_GL"] = "egl"
+    try:
+      import importlib
+      from mujoco.rendering.classic import gl_context
+      importlib.reload(gl_context)
+    except Exception:  # another mujoco layout: make_renderer's error then says what to set
+      pass
+  return gl_backend()
+
+
 def gl_backend() -> str:
   """The OpenGL backend MuJoCo uses here (`MUJOCO_GL`, or `glfw` where it is unset)."""
   return os.environ.get("MUJOCO_GL", "").lower() or "glfw"
@@ -78,6 +86,7 @@ def make_renderer(mj_model: mujoco.MjModel, width: int = 480, height: int = 360
   if not (isinstance(width, int) and isinstance(height, int) and 16 <= width <= 4096
           and 16 <= height <= 4096):
     raise RenderError(f"frame size: got {width}x{height}, each side must be 16-4096 pixels")
+  choose_gl_backend()
   # The offscreen buffer (MJCF <visual><global offwidth/offheight>) must hold the frame.
   mj_model.vis.global_.offwidth = max(mj_model.vis.global_.offwidth, width)
   mj_model.vis.global_.offheight = max(mj_model.vis.global_.offheight, height)
@@ -101,7 +110,6 @@ def backend_problem() -> Optional[str]:
 
 def goal_tip_position(mj_model: mujoco.MjModel, goal: Sequence[float]) -> np.ndarray:
   """`[3]` world position of the arm's `tip` site with the links (and motors) at `goal`."""
-  from sea_jax import model as model_lib
   idx = model_lib.ArmIndex.from_model(mj_model)
   data = mujoco.MjData(mj_model)
   data.qpos[idx.q_qpos] = goal

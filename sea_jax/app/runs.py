@@ -46,8 +46,11 @@ FORMAT = "sea_jax.run/1"
 """Version tag of the run-directory layout, stored in `config.json`."""
 
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+def _umask() -> int:
+  """The process's umask (read at write time: `os.umask` can only be read by setting it)."""
+  mask = os.umask(0)
+  os.umask(mask)
+  return mask
 
 
 class RunError(Exception):
@@ -70,7 +73,7 @@ def write_atomic(path: os.PathLike | str, data: bytes | str) -> None:
       f.write(data)
       f.flush()
       os.fsync(f.fileno())
-    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp's files are private (0600); these are results
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's files are private (0600); these are results
     os.replace(tmp, path)
   except BaseException:
     pathlib.Path(tmp).unlink(missing_ok=True)

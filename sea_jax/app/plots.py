@@ -1,7 +1,7 @@
 """PNG plots of a run: its learning curve, and one episode of learned and classical control.
 
 Both functions take plain host data (rows of `metrics.jsonl`; the dicts of
-`sea_jax.evaluation.record_episode`) and write one PNG through matplotlib's non-interactive Agg
+`sea_jax.envs.evaluation.record_episode`) and write one PNG through matplotlib's non-interactive Agg
 backend, atomically (a temporary file, then `os.replace`), so a failed plot never leaves a broken
 image in place of a good one.
 """
@@ -26,7 +26,7 @@ def _figure(nrows: int, ncols: int, figsize: tuple[float, float], dpi: int, **su
 
 
 def _save(fig, path: os.PathLike | str) -> None:
-  from sea_jax import runs
+  from sea_jax.app import runs
   buf = io.BytesIO()
   fig.savefig(buf, format="png", dpi=fig.dpi)
   runs.write_atomic(path, buf.getvalue())
@@ -87,7 +87,7 @@ def episode(records: Mapping[str, Mapping[str, Any]], path: os.PathLike | str,
   """One episode's link angles, motor angles, spring and motor torques, one column per controller.
 
   Args:
-    records: `{label: record}`, each record from `sea_jax.evaluation.record_episode` (`time`,
+    records: `{label: record}`, each record from `sea_jax.envs.evaluation.record_episode` (`time`,
       `q`, `theta`, `spring_torque`, `motor_torque` `[T + 1, 3]`, `goal` `[3]`), e.g.
       `{"learned": ..., "classical": ...}`.
     path: the PNG to write.

@@ -5,7 +5,7 @@
 `brax.training.agents.ppo.train(environment=SeaEnv(...))` takes it unchanged, and
 `jit(vmap(env.step))` runs it over many thousands of envs.
 
-Physics: TASK_SPEC's arm (`sea_jax.model`), 1 ms steps, an action held for `substeps` physics steps
+Physics: TASK_SPEC's arm (`sea_jax.sim.model`), 1 ms steps, an action held for `substeps` physics steps
 (100 Hz control by default). `env.sys` is a small pytree of the physical parameters that domain
 randomization varies (`SeaSystem`); each step builds the backend model from it, so randomized values
 reach the physics (Brax's `DomainRandomizationVmapWrapper` swaps `env.sys` while tracing).
@@ -27,7 +27,7 @@ Actions (`[3]` in [-1, 1]; NaN becomes 0, values outside are clipped, both count
 - `torque`: motor torque `tau_m = torque_limit * a`, held for the control step.
 - `position`: a link-angle reference `q_ref = 1.25 half_width(B) * a` (`POSITION_RANGE`: goals at
   B's edges need |a| = 0.8, not a saturated tanh) for the internal motor-side PD
-  with gravity compensation (`sea_jax.control`, Tomei 1991) run at every physics step, the way real
+  with gravity compensation (`sea_jax.control.classical`, Tomei 1991) run at every physics step, the way real
   robot controllers take position commands. The internal controller uses the nominal (not the
   randomized) model, as a real one would.
 
@@ -52,7 +52,9 @@ import numpy as np
 from brax.envs.base import Env, State
 from flax import struct
 
-from sea_jax import control, dynamics, model as model_lib
+from sea_jax.control import classical
+
+from sea_jax.sim import dynamics, model as model_lib
 
 TASKS = ("seed", "reach")
 ACTION_MODES = ("torque", "position")
@@ -123,7 +125,7 @@ class EnvConfig:
   """`shaped` (bounded, see RewardScales) or `paper` (the source paper's distance penalty)."""
   backend: str = "fused"
   """Physics backend: `fused` (elementwise JAX compiled from the same MjModel, the fast default on
-  CPU, see sea_jax.fused) or `mjx` (the reference, and the general path for any MJCF)."""
+  CPU, see sea_jax.sim.fused) or `mjx` (the reference, and the general path for any MJCF)."""
   arm: model_lib.ArmConfig = dataclasses.field(default_factory=model_lib.ArmConfig)
   """Physical parameters of the arm."""
   substeps: int = 10
@@ -160,7 +162,7 @@ class EnvConfig:
       if not getattr(self, name) > 0:
         raise ValueError(f"{name}: got {getattr(self, name)}, must be > 0")
     if not isinstance(self.arm, model_lib.ArmConfig):
-      raise ValueError(f"arm: got {type(self.arm).__name__}, expected sea_jax.model.ArmConfig")
+      raise ValueError(f"arm: got {type(self.arm).__name__}, expected sea_jax.sim.model.ArmConfig")
 
   @property
   def horizon(self) -> int:
@@ -210,7 +212,7 @@ class _Backend:
       from mujoco import mjx
       self.module = mjx
     else:
-      from sea_jax import fused
+      from sea_jax.sim import fused
       self.module = fused
     self.model = self.module.put_model(m)
 
@@ -245,7 +247,7 @@ class SeaEnv(Env):
     self.spring_law = config.arm.spring_law()
     self._linear = np.array([k == "linear" for k in self.spring_law.kind])
     self.geometry = model_lib.arm_geometry(self.mj_model)
-    self.gains = control.PDGains(kp=config.kp, kd=config.kd)
+    self.gains = classical.PDGains(kp=config.kp, kd=config.kd)
     self._backend = _Backend(config.backend, self.mj_model)
     self._half_width = jnp.asarray(REACH_HALF_WIDTH, float)
     self._position_range = jnp.asarray(POSITION_RANGE, float)
@@ -313,14 +315,14 @@ class SeaEnv(Env):
       fixed_ctrl = self._torque_limit * a
     else:
       q_ref = self._position_range * a
-      ref = control.motor_reference(self.geometry, self.spring_law, q_ref)
+      ref = classical.motor_reference(self.geometry, self.spring_law, q_ref)
 
     def substep(data, _):
       theta, thetad = data.qpos[idx.theta_qpos], data.qvel[idx.theta_dof]
       if ref is None:
         ctrl = fixed_ctrl
       else:
-        ctrl = control.motor_pd(self.gains, ref, theta, thetad)
+        ctrl = classical.motor_pd(self.gains, ref, theta, thetad)
         ctrl = jnp.clip(ctrl, -self._torque_limit, self._torque_limit)
       data = data.replace(ctrl=data.ctrl.at[idx.actuator].set(ctrl))
       if not self._linear.all():

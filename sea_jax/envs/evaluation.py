@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import State
 
+from sea_jax.envs import env as env_lib
+
 EVAL_SEED = 20240611
 """TASK_SPEC's fixed evaluation seed (the keys of the 256 evaluation episodes derive from it)."""
 EVAL_EPISODES = 256
@@ -31,7 +33,7 @@ def obs_policy(policy) -> PolicyFn:
 
 
 def state_policy(policy) -> PolicyFn:
-  """Adapts a `policy(state) -> action` (e.g. `control.make_classical_policy`)."""
+  """Adapts a `policy(state) -> action` (e.g. `baselines.make_classical_policy`)."""
   return lambda state, rng: policy(state)
 
 
@@ -107,7 +109,6 @@ def evaluate(env, policy_fn: PolicyFn, num_episodes: int = EVAL_EPISODES,
   init = (state, zeros, zeros, jnp.zeros(num_episodes, bool))
   (state, ret, peak, dead), _ = jax.lax.scan(body, init, jnp.arange(env.episode_length))
   js = jax.vmap(env.joint_state)(state.pipeline_state)
-  from sea_jax import env as env_lib
   ok = env_lib.success(js["q"], js["qvel"], state.info["goal"]) & ~dead
   err = jnp.max(jnp.abs(env_lib.wrap_error(js["q"], state.info["goal"])), axis=-1)
   speed = jnp.max(jnp.abs(js["qvel"]), axis=-1)

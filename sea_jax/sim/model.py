@@ -1,4 +1,4 @@
-"""The SEA arm's MuJoCo model: the MJCF in `sea_jax/xml/`, with physical parameters set from Python.
+"""The SEA arm's MuJoCo model: the MJCF in `sea_jax/sim/xml/`, with physical parameters set from Python.
 
 `ArmConfig` holds every physical parameter of TASK_SPEC's "seed" preset; `make_model(arm)` loads
 `xml/sea_arm.xml` and overrides them through `mujoco.MjSpec`, so that nothing needs editing in XML.
@@ -14,7 +14,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
-from sea_jax import dynamics
+from sea_jax.sim import dynamics
 
 NUM_JOINTS = 3
 ROTOR_BODIES = ("rotor1", "rotor2", "rotor3")
@@ -26,8 +26,8 @@ ACTUATORS = ("motor1", "motor2", "motor3")
 
 
 def xml_path(name: str = "sea_arm.xml") -> str:
-  """Path of a model file shipped in `sea_jax/xml/`."""
-  return str(importlib.resources.files("sea_jax") / "xml" / name)
+  """Path of a model file shipped in `sea_jax/sim/xml/`."""
+  return str(importlib.resources.files("sea_jax.sim") / "xml" / name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,7 +103,7 @@ def make_spec(arm: ArmConfig | None = None, xml: str | None = None) -> mujoco.Mj
 
   Linear springs are the MJCF fixed tendons' stiffness. A joint with a nonlinear spring law gets
   tendon stiffness 0: the env applies its torque through `qfrc_applied` every physics step
-  (see `sea_jax.env`).
+  (see `sea_jax.envs.env`).
 
   Args:
     arm: physical parameters; defaults to the seed preset.

@@ -25,7 +25,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from sea_jax.env import SeaSystem
+from sea_jax.envs.env import SeaSystem
 
 
 @dataclasses.dataclass(frozen=True)

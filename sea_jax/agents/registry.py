@@ -1,0 +1,40 @@
+"""The learning algorithms by name: where each one's trainer and config live.
+
+The `sea-jax` command, the benchmarks and the tests look an algorithm up here, so adding a learner
+is one entry: a module with `make_trainer(config, env)` and its config dataclass.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class Algo:
+  """Where an algorithm's trainer lives.
+
+  Attributes:
+    module: the module with `make_trainer(config, env)` and the config class.
+    config: name of the config dataclass in `module`.
+    fixed: config fields this algorithm name implies (TD3 is DDPG with `td3=True`).
+  """
+
+  module: str
+  config: str
+  fixed: tuple[tuple[str, Any], ...] = ()
+
+  def load(self) -> tuple[Any, type]:
+    """`(module, config class)`, imported on first use."""
+    module = importlib.import_module(self.module)
+    return module, getattr(module, self.config)
+
+
+ALGOS: dict[str, Algo] = {
+    "ppo": Algo("sea_jax.agents.ppo", "PPOConfig"),
+    "sac": Algo("sea_jax.agents.sac", "SACConfig"),
+    "ddpg": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", False),)),
+    "td3": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", True),)),
+}
+"""Every algorithm, by the name the CLI and the benchmarks use."""
