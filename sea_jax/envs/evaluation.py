@@ -15,6 +15,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import State
 
 from sea_jax.envs import env as env_lib
@@ -53,7 +54,6 @@ class EvalResult(NamedTuple):
 
   def summary(self) -> dict[str, float]:
     """Plain floats for logs: success rate and final-error statistics."""
-    import numpy as np
     err = np.asarray(self.final_error)
     return {
         "success_rate": float(self.success_rate),
@@ -150,3 +150,28 @@ def record_episode(env, policy_fn: PolicyFn, episode: int = 0,
   out = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), frame(state), frames)
   out["goal"] = state.info["goal"]
   return out
+
+
+def host_policy(fn: Callable[[np.ndarray], np.ndarray], action_size: int = 3) -> PolicyFn:
+  """Adapts a policy that runs on the host, outside JAX (e.g. a PyTorch network of
+  Stable-Baselines3), so `evaluate` scores it on exactly TASK_SPEC's episodes.
+
+  Not pure: `fn` is called through `jax.pure_callback`, once per control step for the whole
+  batch of episodes (under `evaluate`'s vmap it receives `[num_episodes, obs_size]`).
+
+  Args:
+    fn: `fn(obs [B, obs_size] float32) -> action [B, action_size]`.
+    action_size: the env's action size.
+  """
+  def call(obs):
+    obs = np.asarray(obs, np.float32)
+    batch = obs.reshape((-1, obs.shape[-1]))
+    action = np.asarray(fn(batch), np.float32).reshape(obs.shape[:-1] + (action_size,))
+    return action
+
+  def policy(state, rng):
+    del rng
+    out = jax.ShapeDtypeStruct(state.obs.shape[:-1] + (action_size,), jnp.float32)
+    return jax.pure_callback(call, out, state.obs.astype(jnp.float32), vmap_method="expand_dims")
+
+  return policy

@@ -20,9 +20,10 @@ logs as its success rate) and *terminated* only by a physics blow-up. Seeding fo
 `reset(seed=s)` seeds `np_random`, from which each episode's JAX key is drawn, so equal seeds give
 equal episodes.
 
-Each call crosses from Python to a jitted JAX function and back (a few hundred microseconds on
-CPU beside the step itself), which is the price of Gymnasium's per-step API; for throughput,
-train on the JAX env directly (`sea-jax train`).
+Each step is one compiled JAX call and one device-to-host transfer (tens of microseconds on CPU
+beside the physics), which is the price of Gymnasium's per-step API; for Stable-Baselines3,
+`sea_jax.envs.sb3.SeaVecEnv` steps a whole batch in one call; for throughput, train on the JAX
+env directly (`sea-jax train`).
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ def _config(config: Optional[env_lib.EnvConfig], overrides: dict[str, Any]) -> e
   return dataclasses.replace(config, **overrides) if overrides else config
 
 
-def _spaces(env: env_lib.SeaEnv) -> tuple[spaces.Box, spaces.Box]:
+def spaces_of(env: env_lib.SeaEnv) -> tuple[spaces.Box, spaces.Box]:
+  """A SEA env's Gymnasium spaces: observation `Box(-inf, inf, (22,))`, action `Box(-1, 1, (3,))`."""
   obs = spaces.Box(-np.inf, np.inf, (env.observation_size,), np.float32)
   act = spaces.Box(-1.0, 1.0, (env.action_size,), np.float32)
   return obs, act
@@ -84,12 +86,24 @@ class SeaGymEnv(gymnasium.Env):
     if render_mode not in (None, "rgb_array"):
       raise ValueError(f"render_mode: got {render_mode!r}, allowed None or 'rgb_array'")
     self.sea_env = env_lib.SeaEnv(_config(config, overrides))
-    self.observation_space, self.action_space = _spaces(self.sea_env)
+    self.observation_space, self.action_space = spaces_of(self.sea_env)
     self.render_mode = render_mode
     self.horizon = self.sea_env.episode_length
+    env, horizon = self.sea_env, self.horizon
+
+    def step(state, t, action):
+      state = env.step(state, action)
+      t = t + 1
+      terminated = state.done > 0
+      truncated = (t >= horizon) & ~terminated
+      return state, (state.obs.astype(jnp.float32), state.reward, terminated, truncated,
+                     _info(state.metrics, truncated))
+
     self._reset = jax.jit(self.sea_env.reset)
     self._reset_to = jax.jit(self.sea_env.reset_to)
-    self._step = jax.jit(self.sea_env.step)
+    # One compiled call and one device-to-host transfer per step: Gymnasium's per-step API
+    # costs a Python round trip, not a dozen small eager JAX ops.
+    self._step = jax.jit(step)
     self._state = None
     self._t = 0
     self._renderer = None
@@ -112,14 +126,11 @@ class SeaGymEnv(gymnasium.Env):
   def step(self, action):
     if self._state is None:
       raise gymnasium.error.ResetNeeded("call reset() before step()")
-    self._state = self._step(self._state, jnp.asarray(action, jnp.float32))
+    self._state, out = self._step(self._state, self._t, np.asarray(action, np.float32))
+    obs, reward, terminated, truncated, info = jax.device_get(out)
     self._t += 1
-    terminated = bool(self._state.done > 0)
-    truncated = self._t >= self.horizon and not terminated
-    info = {k: np.asarray(v).item()
-            for k, v in _info(self._state.metrics, jnp.asarray(truncated)).items()}
-    return (np.asarray(self._state.obs, np.float32), float(self._state.reward), terminated,
-            truncated, info)
+    return (obs, float(reward), bool(terminated), bool(truncated),
+            {k: v.item() for k, v in info.items()})
 
   def render(self):
     if self.render_mode != "rgb_array" or self._state is None:
@@ -133,6 +144,73 @@ class SeaGymEnv(gymnasium.Env):
     if self._renderer is not None:
       self._renderer.close()
       self._renderer = None
+
+
+class Batched:
+  """`num_envs` SEA envs stepped by one `jit(vmap(step))` with same-step auto-reset: the core of
+  `SeaVectorEnv` (Gymnasium) and `sea_jax.envs.sb3.SeaVecEnv` (Stable-Baselines3).
+
+  Not pure: holds the batch's state, step counters and key on the device. Each `step` is one
+  compiled call and one device-to-host transfer of the small outputs.
+
+  Args:
+    num_envs: envs in the batch.
+    config: the env's settings.
+    overrides: `EnvConfig` fields replacing those of `config`.
+  """
+
+  def __init__(self, num_envs: int, config: Optional[env_lib.EnvConfig],
+               overrides: dict[str, Any]):
+    if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
+      raise ValueError(f"num_envs: got {num_envs!r}, must be an integer >= 1")
+    self.env = env = env_lib.SeaEnv(_config(config, overrides))
+    self.num_envs = num_envs
+    self.horizon = horizon = env.episode_length
+
+    def reset(key):
+      state = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+      return state, state.obs.astype(jnp.float32), state.info["start"], state.info["goal"]
+
+    def step(state, t, action, key):
+      state = jax.vmap(env.step)(state, action)
+      t = t + 1
+      terminated = state.done > 0
+      truncated = (t >= horizon) & ~terminated
+      ended = terminated | truncated
+      info = _info(state.metrics, truncated)
+      final_obs, reward = state.obs.astype(jnp.float32), state.reward
+      fresh = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+      fresh = jax.tree.map(lambda f, s: f.astype(s.dtype), fresh, state)
+      state = jax.tree.map(
+          lambda f, s: jnp.where(jnp.reshape(ended, ended.shape + (1,) * (s.ndim - 1)), f, s),
+          fresh, state)
+      out = (state.obs.astype(jnp.float32), reward, terminated, truncated, info, final_obs)
+      return state, jnp.where(ended, 0, t), out
+
+    self._reset_fn = jax.jit(reset)
+    self._step_fn = jax.jit(step)
+    self.state = None
+    self._t = None
+    self._key = None
+
+  def reset(self, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """New episodes in every env from `seed`: `(obs [num_envs, 22], {start, goal [num_envs, 3]})`."""
+    key, k_reset = jax.random.split(jax.random.PRNGKey(seed))
+    self._key = key
+    self.state, *out = self._reset_fn(k_reset)
+    obs, start, goal = jax.device_get(out)
+    self._t = jnp.zeros((self.num_envs,), jnp.int32)
+    return obs, {"start": start, "goal": goal}
+
+  def step(self, actions) -> tuple:
+    """`(obs, reward, terminated, truncated, info, final_obs)` as numpy arrays over the batch
+    (`final_obs` is the ended episodes' last observation, `obs` the new episodes' first)."""
+    if self.state is None:
+      raise gymnasium.error.ResetNeeded("call reset() before step()")
+    self._key, key = jax.random.split(self._key)
+    self.state, self._t, out = self._step_fn(self.state, self._t,
+                                             np.asarray(actions, np.float32), key)
+    return jax.device_get(out)
 
 
 class SeaVectorEnv(gymnasium.vector.VectorEnv):
@@ -152,63 +230,25 @@ class SeaVectorEnv(gymnasium.vector.VectorEnv):
 
   def __init__(self, num_envs: int = 16, config: Optional[env_lib.EnvConfig] = None,
                **overrides):
-    if not isinstance(num_envs, int) or num_envs < 1:
-      raise ValueError(f"num_envs: got {num_envs!r}, must be an integer >= 1")
-    env = env_lib.SeaEnv(_config(config, overrides))
-    self.sea_env = env
+    self._batch = Batched(num_envs, config, overrides)
+    self.sea_env = self._batch.env
     self.num_envs = num_envs
-    self.single_observation_space, self.single_action_space = _spaces(env)
+    self.single_observation_space, self.single_action_space = spaces_of(self.sea_env)
     self.observation_space = batch_space(self.single_observation_space, num_envs)
     self.action_space = batch_space(self.single_action_space, num_envs)
-    self.horizon = horizon = env.episode_length
-
-    def reset(key):
-      return jax.vmap(env.reset)(jax.random.split(key, num_envs))
-
-    def step(state, t, action, key):
-      state = jax.vmap(env.step)(state, action)
-      t = t + 1
-      terminated = state.done > 0
-      truncated = (t >= horizon) & ~terminated
-      ended = terminated | truncated
-      info = _info(state.metrics, truncated)
-      final_obs, reward = state.obs, state.reward
-      fresh = jax.vmap(env.reset)(jax.random.split(key, num_envs))
-      fresh = jax.tree.map(lambda f, s: f.astype(s.dtype), fresh, state)
-      state = jax.tree.map(
-          lambda f, s: jnp.where(jnp.reshape(ended, ended.shape + (1,) * (s.ndim - 1)), f, s),
-          fresh, state)
-      return state, jnp.where(ended, 0, t), final_obs, reward, terminated, truncated, info
-
-    self._reset_fn = jax.jit(reset)
-    self._step_fn = jax.jit(step)
-    self._state = None
-    self._t = None
-    self._key = None
+    self.horizon = self._batch.horizon
 
   def reset(self, *, seed: Optional[int] = None, options: Optional[dict[str, Any]] = None):
     if seed is not None:
       self._np_random, self._np_random_seed = gymnasium.utils.seeding.np_random(seed)
-    key = jax.random.PRNGKey(int(self.np_random.integers(0, 2**31 - 1)))
-    key, k_reset = jax.random.split(key)
-    self._key = key
-    self._state = self._reset_fn(k_reset)
-    self._t = jnp.zeros((self.num_envs,), jnp.int32)
-    return np.asarray(self._state.obs, np.float32), _reset_info(self._state)
+    return self._batch.reset(int(self.np_random.integers(0, 2**31 - 1)))
 
   def step(self, actions):
-    if self._state is None:
-      raise gymnasium.error.ResetNeeded("call reset() before step()")
-    self._key, key = jax.random.split(self._key)
-    self._state, self._t, final_obs, reward, terminated, truncated, info = self._step_fn(
-        self._state, self._t, jnp.asarray(actions, jnp.float32), key)
-    terminated, truncated = np.asarray(terminated), np.asarray(truncated)
-    ended = terminated | truncated
-    infos = {k: np.asarray(v) for k, v in info.items()}
-    infos["final_obs"] = np.asarray(final_obs, np.float32)
-    infos["_final_obs"] = ended
-    return (np.asarray(self._state.obs, np.float32), np.asarray(reward, np.float64), terminated,
-            truncated, infos)
+    obs, reward, terminated, truncated, info, final_obs = self._batch.step(actions)
+    infos = dict(info)
+    infos["final_obs"] = final_obs
+    infos["_final_obs"] = terminated | truncated
+    return obs, np.asarray(reward, np.float64), terminated, truncated, infos
 
 
 def register_envs() -> None:

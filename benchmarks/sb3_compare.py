@@ -1,0 +1,280 @@
+"""Stable-Baselines3 beside the project's agents: same tasks, same success test, same time cap.
+
+SB3's PPO (default settings, 8 envs, `VecNormalize` of observations and rewards, as TASK_SPEC's
+reference run) and TD3 (default settings, one env, one gradient step per env step) train through
+the project's own adapters on TASK_SPEC's tasks, in the action mode `time_to_solve.py` uses
+(`seed` torque, `reach` position). Every run is its own process and its clock starts with the
+process (imports included), as in `time_to_solve.py`; every `--eval-interval` seconds of training
+the deterministic policy is scored by TASK_SPEC's evaluation (`sea_jax.envs.evaluation.evaluate`
+on the 256 fixed episodes, the SB3 network called from JAX through `evaluation.host_policy`), and
+the run stops at the first evaluation with >= 90% success or at the cap. The table puts the
+project's rows from `benchmarks/results/time_to_solve.json` beside them.
+
+    pip install -e ".[compare]"                     # Stable-Baselines3 and a CPU PyTorch
+    python benchmarks/sb3_compare.py                # SB3 PPO and TD3 on reach and seed, 300 s cap
+    python benchmarks/sb3_compare.py --agents sb3_ppo --tasks reach --cap 120
+    python benchmarks/sb3_compare.py --speed        # the adapters' env steps/s only
+
+`--adapter` picks how SB3 sees the env: `batched` (default; `sea_jax.envs.sb3.SeaVecEnv`, all envs
+in one compiled call) or `dummy` (SB3's `DummyVecEnv` over `gymnasium.make("sea_jax/...-v1")`, one
+env at a time, what a new user writes first). `--speed` measures both adapters' raw env steps/s
+(zero actions, no learning) and SB3 PPO's training env steps/s through each, in one table.
+"""
+
+from __future__ import annotations
+
+import time
+
+_T_START = time.time()  # a worker's clock starts before its imports
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+from typing import Any, Optional
+
+AGENTS = ("sb3_ppo", "sb3_td3")
+TASKS = ("reach", "seed")
+ACTION_MODES = {"seed": "torque", "reach": "position"}  # as time_to_solve.py
+GYM_IDS = {"reach": "sea_jax/Reach-v1", "seed": "sea_jax/Seed-v1"}
+RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+SOLVE_RATE = 0.9  # TASK_SPEC
+
+
+def _load() -> str:
+  try:
+    with open("/proc/loadavg") as f:
+      return " ".join(f.read().split()[:3])
+  except OSError:
+    return "unknown"
+
+
+def make_venv(agent: str, task: str, adapter: str):
+  """The SB3 vector env of a run: SB3's defaults (PPO: 8 envs and VecNormalize, TD3: one env),
+  over the batched adapter or a DummyVecEnv of Gymnasium envs."""
+  import gymnasium
+  from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
+
+  import sea_jax.envs.gym  # noqa: F401  (registers the ids)
+  from sea_jax.envs import sb3
+
+  num_envs = 8 if agent == "sb3_ppo" else 1
+  mode = ACTION_MODES[task]
+  if adapter == "batched":
+    venv = sb3.SeaVecEnv(num_envs, task=task, action_mode=mode)
+  else:
+    venv = DummyVecEnv([lambda: gymnasium.make(GYM_IDS[task], action_mode=mode)] * num_envs)
+  venv = VecMonitor(venv)
+  return VecNormalize(venv) if agent == "sb3_ppo" else venv
+
+
+def make_model(agent: str, venv, seed: int):
+  from stable_baselines3 import PPO, TD3
+  cls = PPO if agent == "sb3_ppo" else TD3
+  return cls("MlpPolicy", venv, seed=seed, device="cpu", verbose=0)
+
+
+def make_evaluator(task: str, model, venv):
+  """`evaluate() -> summary`: TASK_SPEC's 256 episodes under the model's deterministic policy
+  (observations normalized by the VecNormalize statistics where there are some)."""
+  import jax
+  import numpy as np
+  from stable_baselines3.common.vec_env import VecNormalize
+
+  from sea_jax.envs import env as env_lib
+  from sea_jax.envs import evaluation
+
+  eval_env = env_lib.SeaEnv(env_lib.EnvConfig(task=task, action_mode=ACTION_MODES[task]))
+
+  def act(obs):
+    if isinstance(venv, VecNormalize):
+      obs = venv.normalize_obs(obs)
+    action, _ = model.predict(obs, deterministic=True)
+    return np.asarray(action, np.float32)
+
+  policy = evaluation.host_policy(act)
+  run = jax.jit(lambda: evaluation.evaluate(eval_env, policy))
+  return lambda: run().summary()
+
+
+def worker(args: argparse.Namespace) -> None:
+  """One timed run; writes its record (JSON) to `args.record`."""
+  from stable_baselines3.common.callbacks import BaseCallback
+
+  record: dict[str, Any] = {"agent": args.agents[0], "task": args.tasks[0], "cap_s": args.cap,
+                            "adapter": args.adapter, "curve": [], "load_before": _load()}
+  agent, task = args.agents[0], args.tasks[0]
+  venv = make_venv(agent, task, args.adapter)
+  model = make_model(agent, venv, args.seed)
+  evaluate = make_evaluator(task, model, venv)
+  record["ready_s"] = time.time() - _T_START
+
+  class Timed(BaseCallback):
+    def __init__(self):
+      super().__init__()
+      self.last_eval = time.time()
+      self.train_s = 0.0
+      self.t0 = time.time()
+
+    def _on_step(self) -> bool:
+      now = time.time()
+      if now - _T_START >= args.cap:
+        return False
+      if now - self.last_eval < args.eval_interval:
+        return True
+      self.train_s += now - self.t0
+      summary = evaluate()
+      wall = time.time() - _T_START
+      if wall > args.cap:
+        return False
+      point = {"wall_s": wall, "env_steps": int(self.num_timesteps),
+               "success_rate": summary["success_rate"],
+               "final_error_median": summary["final_error_median"],
+               "train_sps": self.num_timesteps / max(self.train_s, 1e-9)}
+      record["curve"].append(point)
+      _write(args.record, record)
+      self.last_eval = self.t0 = time.time()
+      return summary["success_rate"] < SOLVE_RATE
+
+  model.learn(total_timesteps=10**9, callback=Timed())
+  record["finished_s"] = time.time() - _T_START
+  record["load_after"] = _load()
+  _write(args.record, record)
+
+
+def _write(path: str, data: Any) -> None:
+  tmp = f"{path}.tmp"
+  with open(tmp, "w") as f:
+    json.dump(data, f, indent=1)
+  os.replace(tmp, path)
+
+
+def summarize(run: dict[str, Any]) -> dict[str, Any]:
+  points = run.get("curve", [])
+  solved = [p for p in points if p["success_rate"] >= SOLVE_RATE]
+  best = max(points, key=lambda p: (p["success_rate"], -p["final_error_median"]), default=None)
+  at = solved[0] if solved else (points[-1] if points else None)
+  return {"agent": run["agent"], "task": run["task"], "solved": bool(solved),
+          "time_to_solve_s": solved[0]["wall_s"] if solved else None,
+          "env_steps": at["env_steps"] if at else None,
+          "best_success_rate": best["success_rate"] if best else None,
+          "final_error_median": best["final_error_median"] if best else None,
+          "train_sps": at["train_sps"] if at else None, "adapter": run.get("adapter"),
+          "status": run.get("status", "ok")}
+
+
+def run_one(agent: str, task: str, args: argparse.Namespace) -> dict[str, Any]:
+  with tempfile.TemporaryDirectory() as tmp:
+    record = os.path.join(tmp, "run.json")
+    cmd = [sys.executable, __file__, "--worker", "--record", record, "--agents", agent,
+           "--tasks", task, "--cap", str(args.cap), "--eval-interval", str(args.eval_interval),
+           "--adapter", args.adapter, "--seed", str(args.seed)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.cap + 300)
+    if os.path.exists(record):
+      with open(record) as f:
+        run = json.load(f)
+    else:
+      run = {"agent": agent, "task": task, "curve": []}
+    if proc.returncode != 0:
+      run["status"] = f"failed (exit {proc.returncode})"
+      run["log_tail"] = proc.stderr[-2000:]
+    return run
+
+
+def speed(args: argparse.Namespace) -> list[dict[str, Any]]:
+  """Raw env steps/s of each adapter (8 envs, zero actions) and SB3 PPO's training env steps/s."""
+  import numpy as np
+
+  rows = []
+  for adapter in ("dummy", "batched"):
+    venv = make_venv("sb3_ppo", "reach", adapter)
+    venv.reset()
+    zeros = np.zeros((venv.num_envs, 3), np.float32)
+    for _ in range(20):
+      venv.step(zeros)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < args.speed_seconds:
+      venv.step(zeros)
+      n += venv.num_envs
+    raw = n / (time.perf_counter() - t0)
+    model = make_model("sb3_ppo", venv, args.seed)
+    model.learn(total_timesteps=2048)  # warm-up: the first rollout and update
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=4 * 2048, reset_num_timesteps=False)
+    train = 4 * 2048 / (time.perf_counter() - t0)
+    rows.append({"adapter": adapter, "env_steps_per_s": raw, "ppo_train_env_steps_per_s": train,
+                 "load": _load()})
+  return rows
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=AGENTS)
+  parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+  parser.add_argument("--cap", type=float, default=300.0, help="wall-clock cap per run, s")
+  parser.add_argument("--eval-interval", type=float, default=30.0,
+                      help="seconds of training between evaluations (they count in the time)")
+  parser.add_argument("--adapter", default="batched", choices=("batched", "dummy"))
+  parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--speed", action="store_true", help="measure the adapters' speed only")
+  parser.add_argument("--speed-seconds", type=float, default=5.0)
+  parser.add_argument("--out", default=str(RESULTS / "sb3_compare.json"))
+  parser.add_argument("--project", default=str(RESULTS / "time_to_solve.json"),
+                      help="the project's time-to-solve results, for the same table")
+  parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+  parser.add_argument("--record", help=argparse.SUPPRESS)
+  args = parser.parse_args(argv)
+  for name in ("cap", "eval_interval", "speed_seconds"):
+    value = getattr(args, name)
+    if not (value > 0 and value != float("inf")):
+      parser.error(f"--{name.replace('_', '-')}: got {value}, must be a finite number > 0")
+  try:
+    import stable_baselines3  # noqa: F401
+  except ImportError:
+    print("sb3_compare: Stable-Baselines3 is not installed (pip install -e \".[compare]\")",
+          file=sys.stderr)
+    return 2
+  if args.worker:
+    worker(args)
+    return 0
+  out: dict[str, Any] = {"cap_s": args.cap, "eval_interval_s": args.eval_interval,
+                         "machine": {"cpus": os.cpu_count(), "load_before": _load()}}
+  if args.speed:
+    out["speed"] = rows = speed(args)
+    print("| adapter (8 envs) | env steps/s (zero actions) | SB3 PPO training env steps/s | load |")
+    print("|---|---:|---:|---|")
+    for r in rows:
+      print(f"| {r['adapter']} | {r['env_steps_per_s']:,.0f} | "
+            f"{r['ppo_train_env_steps_per_s']:,.0f} | {r['load']} |")
+  else:
+    runs = [run_one(a, t, args) for t in args.tasks for a in args.agents]
+    out["runs"] = runs
+    out["rows"] = rows = [summarize(r) for r in runs]
+    project = []
+    if os.path.exists(args.project):
+      with open(args.project) as f:
+        project = [r for r in json.load(f).get("rows", []) if r["task"] in args.tasks]
+    print(f"| agent | task | solved (cap {args.cap:.0f} s) | time to solve | env steps | best "
+          "success | median final error | training env steps/s |")
+    print("|---|---|---|---:|---:|---:|---:|---:|")
+    for r in sorted(rows + project, key=lambda r: (r["task"], r["agent"])):
+      tts = f"{r['time_to_solve_s']:.1f} s" if r.get("time_to_solve_s") else "-"
+      sps = f"{r['train_sps']:,.0f}" if r.get("train_sps") else "-"
+      steps = f"{r['env_steps'] / 1e6:.2f} M" if r.get("env_steps") else "-"
+      best = r.get("best_success_rate")
+      err = r.get("final_error_median")
+      print(f"| {r['agent']} | {r['task']} | {'yes' if r['solved'] else 'no'} | {tts} | {steps} "
+            f"| {'-' if best is None else f'{100 * best:.1f}%'} | "
+            f"{'-' if err is None else f'{err:.3g} rad'} | {sps} |")
+  out["machine"]["load_after"] = _load()
+  pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+  _write(args.out, out)
+  print(f"wrote {args.out}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
