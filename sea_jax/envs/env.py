@@ -93,6 +93,27 @@ def success(q: jax.Array, qvel: jax.Array, goal: jax.Array) -> jax.Array:
   return (err < SUCCESS_ANGLE) & (jnp.max(jnp.abs(qvel), axis=-1) < SUCCESS_SPEED)
 
 
+PAPER_REWARD_MIN_DISTANCE = 1e-6
+"""rad: the only guard of the paper's reward, `1 / max(x, 1e-6)` (at most 1e6 at the goal)."""
+
+
+def paper_reward(error: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """Eq. (3) of Clark, Guan and Kamat, as written: `r = 1/x + h(x)`, `x = sum_i |q_i - g_i|`,
+  `h(x) = 2.5 - x` for `x <= 2.5`, else 0 (TASK_SPEC). The `1/x` term is unbounded near the goal
+  (the reproduction studies its effect); the only guard is `x >= PAPER_REWARD_MIN_DISTANCE`.
+
+  Args:
+    error: `[3]` link-angle error `wrap(q - g)` (the base yaw wrapped, as the success test).
+
+  Returns:
+    `(reward, terms)`, terms `distance` (x, rad), `inverse` (1 / x) and `linear` (h(x)).
+  """
+  x = jnp.sum(jnp.abs(error))
+  inverse = 1.0 / jnp.maximum(x, PAPER_REWARD_MIN_DISTANCE)
+  linear = jnp.where(x <= 2.5, 2.5 - x, 0.0)
+  return inverse + linear, {"distance": x, "inverse": inverse, "linear": linear}
+
+
 @dataclasses.dataclass(frozen=True)
 class RewardScales:
   """Scales of the `shaped` reward's raw terms; the reward is `sum_k scale_k * raw_k`.
@@ -122,7 +143,8 @@ class EnvConfig:
   action_mode: str = "position"
   """`position` (link-angle references to an internal PD with gravity compensation) or `torque`."""
   reward: str = "shaped"
-  """`shaped` (bounded, see RewardScales) or `paper` (the source paper's distance penalty)."""
+  """`shaped` (bounded, see RewardScales) or `paper` (eq. 3 of the source paper, `1/x + h(x)`,
+  unbounded near the goal; see `paper_reward`)."""
   backend: str = "fused"
   """Physics backend: `fused` (elementwise JAX compiled from the same MjModel, the fast default on
   CPU, see sea_jax.sim.fused) or `mjx` (the reference, and the general path for any MJCF)."""
@@ -387,9 +409,7 @@ class SeaEnv(Env):
     s = self.joint_state(data)
     e = wrap_error(s["q"], goal)
     if self.config.reward == "paper":
-      # The source paper rewards closeness to the goal angles: r = -sum_i |g_i - q_i|.
-      terms = {"distance": jnp.sum(jnp.abs(e))}
-      return -terms["distance"], terms
+      return paper_reward(e)
     sq = jnp.sum(e**2)
     terms = {
         "error": jnp.sqrt(sq),
