@@ -353,7 +353,13 @@ class SeaEnv(Env):
         qfrc = (jnp.zeros_like(data.qvel).at[idx.q_dof].set(tau_s)
                 .at[idx.theta_dof].set(-tau_s))
         data = data.replace(qfrc_applied=qfrc)
+      qpos = data.qpos
       data = self._backend.module.step(physics, data)
+      if cfg.arm.velocity_clamp is not None:  # the PyBullet defect reproduction only
+        # As PyBullet, the clamped speed is the one that moves the joints: in semi-implicit
+        # Euler qpos' = qpos + dt qvel', so the step is redone with qvel' clipped (hinges only).
+        qvel = jnp.clip(data.qvel, -cfg.arm.velocity_clamp, cfg.arm.velocity_clamp)
+        data = data.replace(qvel=qvel, qpos=qpos + cfg.arm.timestep * qvel)
       return data, ctrl
 
     data, ctrls = jax.lax.scan(substep, state.pipeline_state, None, length=cfg.substeps)

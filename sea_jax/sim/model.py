@@ -61,6 +61,10 @@ class ArmConfig:
   """Physics step, s (> 0)."""
   gravity: float = 9.81
   """Gravity along -z, m/s^2."""
+  velocity_clamp: float | None = None
+  """Every joint speed clipped to +-this after each physics step, rad/s, as PyBullet's
+  `maxJointVelocity` (default 100) does; None: no clamp (MuJoCo's physics, TASK_SPEC's arm). Only
+  the defect reproduction `pybullet_defect()` sets it."""
 
   def __post_init__(self):
     def vec(name):
@@ -86,11 +90,42 @@ class ArmConfig:
       raise ValueError(f"torque_limit: got {self.torque_limit}, must be > 0 Nm")
     if not self.timestep > 0:
       raise ValueError(f"timestep: got {self.timestep}, must be > 0 s")
+    if self.velocity_clamp is not None and not (0 < self.velocity_clamp < float("inf")):
+      raise ValueError(f"velocity_clamp: got {self.velocity_clamp}, must be None or a finite "
+                       "speed > 0 rad/s")
     self.spring_law()  # validates kinds and parameters
 
   def spring_law(self) -> dynamics.SpringLaw:
     """The per-joint spring law as a pytree for `dynamics.spring_torque`."""
     return dynamics.SpringLaw.create(self.stiffness, self.spring_kind, self.spring_param)
+
+
+MASSLESS_ROTOR_INERTIA = 1e-6
+"""kg m^2 (and kg): the "massless" rotor of the defect reproduction; MuJoCo needs moving bodies to
+have some mass, and 1e-6 is 10^5 times below the real rotors' (an eigenfrequency of ~22,000 rad/s
+against the real elbow's 38 rad/s)."""
+PYBULLET_VELOCITY_CLAMP = 100.0
+"""rad/s: PyBullet's default `maxJointVelocity`, the clamp the source paper's rotors saturated at."""
+
+
+def pybullet_defect(**overrides) -> ArmConfig:
+  """DEFECT REPRODUCTION, not a model of the arm: the source paper's PyBullet simulation.
+
+  Clark, Guan and Kamat loaded the URDF without its inertias (`URDF_USE_INERTIA_FROM_FILE` unset),
+  so the rotors were (nearly) massless, and PyBullet clamps every joint speed at 100 rad/s, where
+  those rotors saturated. This preset reproduces both: rotor masses and inertias of
+  `MASSLESS_ROTOR_INERTIA` and `velocity_clamp = PYBULLET_VELOCITY_CLAMP`. It exists for the
+  reproduction study (`benchmarks/seed_paper.py`); nothing else uses it, and it fails the arm's
+  analytic-frequency check (tests/test_defect_preset.py).
+
+  Args:
+    **overrides: further `ArmConfig` fields.
+  """
+  tiny = MASSLESS_ROTOR_INERTIA
+  fields = dict(rotor_inertia=((tiny,) * 3,) * 3, rotor_mass=(tiny,) * 3,
+                velocity_clamp=PYBULLET_VELOCITY_CLAMP)
+  fields.update(overrides)
+  return ArmConfig(**fields)
 
 
 def make_model(arm: ArmConfig | None = None, xml: str | None = None) -> mujoco.MjModel:
