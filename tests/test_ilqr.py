@@ -192,3 +192,63 @@ def test_config_validation():
     ilqr.ILQRConfig(mu_factor=1.0)
   with pytest.raises(ValueError, match="min_reduction_ratio"):
     ilqr.ILQRConfig(min_reduction_ratio=1.5)
+
+
+# ------------------------------------------------------------------------ fitted linear models
+from sea_jax.control import linear_models  # noqa: E402
+
+
+def _linear_data(A, B, c, N, noise, seed):
+  """Rollouts of x_{t+1} = A_t x_t + B_t u_t + c_t + noise, with exploring inputs."""
+  r = np.random.default_rng(seed)
+  T, n, m = B.shape
+  x = np.zeros((N, T + 1, n))
+  x[:, 0] = r.standard_normal((N, n))
+  u = r.standard_normal((N, T, m))
+  for t in range(T):
+    x[:, t + 1] = (x[:, t] @ A[t].T + u[:, t] @ B[t].T + c[t]
+                   + noise * r.standard_normal((N, n)))
+  return x, u
+
+
+def test_fit_recovers_time_varying_linear_system():
+  r = np.random.default_rng(3)
+  T, n, m, N, noise = 6, 4, 2, 4000, 0.01
+  A = np.eye(n) + 0.2 * r.standard_normal((T, n, n))
+  B = r.standard_normal((T, n, m))
+  c = 5.0 * r.standard_normal((T, n))  # large offsets: the intercept matters
+  x, u = _linear_data(A, B, c, N, noise, seed=4)
+  x, u = x.astype(np.float32), u.astype(np.float32)
+  fit = jax.jit(linear_models.fit_linear_dynamics)(x, u, prior_strength=0.0)
+  # Standard error of each coefficient ~ noise / sqrt(N) / std(regressor) ~ 2e-4.
+  np.testing.assert_allclose(np.asarray(fit.A), A, atol=2e-3)
+  np.testing.assert_allclose(np.asarray(fit.B), B, atol=2e-3)
+  np.testing.assert_allclose(np.asarray(fit.c), c, atol=1e-2)
+  np.testing.assert_allclose(np.asarray(fit.cov), noise**2 * np.broadcast_to(np.eye(n), (T, n, n)),
+                             atol=0.4 * noise**2)
+  pred = linear_models.predict(fit, x, u)
+  assert np.sqrt(np.mean((np.asarray(pred) - x[:, 1:])**2)) < 1.2 * noise
+  # The default prior (one pseudo-sample of the pooled fit against 4000 rollouts) barely biases
+  # the means; it widens the covariance by its share of the pooled fit's misfit (this system's
+  # steps are unrelated, so the pooled fit is poor).
+  fit1 = linear_models.fit_linear_dynamics(x, u)
+  np.testing.assert_allclose(np.asarray(fit1.A), A, atol=5e-3)
+  np.testing.assert_allclose(np.asarray(fit1.B), B, atol=5e-3)
+  assert np.all(np.diagonal(np.asarray(fit1.cov), axis1=1, axis2=2) >= 0.5 * noise**2)
+
+
+def test_fit_prior_makes_small_batches_usable():
+  # Fewer rollouts per step (3) than unknowns per row (n + m + 1 = 7): per-step least squares is
+  # underdetermined; the pooled prior (a time-invariant system here) recovers A and B.
+  r = np.random.default_rng(5)
+  T, n, m, N = 200, 4, 2, 3
+  A1 = np.eye(n) + 0.2 * r.standard_normal((n, n))
+  B1 = r.standard_normal((n, m))
+  A, B = np.broadcast_to(A1, (T, n, n)), np.broadcast_to(B1, (T, n, m))
+  c = np.broadcast_to(r.standard_normal(n), (T, n))
+  x, u = _linear_data(A, B, c, N, 0.01, seed=6)
+  err = lambda fit: np.max(np.abs(np.asarray(fit.A) - A))
+  with_prior = linear_models.fit_linear_dynamics(x, u, prior_strength=20.0)
+  without = linear_models.fit_linear_dynamics(x, u, prior_strength=0.0)
+  assert err(with_prior) < 0.02
+  assert err(without) > 0.1
