@@ -252,3 +252,54 @@ def test_fit_prior_makes_small_batches_usable():
   without = linear_models.fit_linear_dynamics(x, u, prior_strength=0.0)
   assert err(with_prior) < 0.02
   assert err(without) > 0.1
+
+
+# ------------------------------------------------------------------------ the arm
+from sea_jax.envs import env as env_lib  # noqa: E402
+from sea_jax.envs import evaluation, model_based  # noqa: E402
+
+
+def test_fitted_arm_model_predicts_like_exact_jacobians():
+  # Around the nominal of one reach episode (1 s), 512 rollouts with 2 Nm action noise: the
+  # fitted model's one-step prediction error on 64 fresh rollouts is that of the exact
+  # linearization (jax.jacfwd through the fused step), both far below the motion itself.
+  env = env_lib.SeaEnv(env_lib.EnvConfig(task="reach", action_mode="torque", episode_length=100))
+  step = model_based.make_step_fn(env)
+
+  def run(key):
+    state = env.reset(key)
+    q_ref = model_based.quintic_reference(env, state.info["start"], state.info["goal"], 1.5)
+    x_ref, u_ref = model_based.reference_from_links(env, q_ref)
+    x0 = model_based.arm_state(env, state.pipeline_state)
+    pd = model_based.initial_controller(env, x_ref, u_ref)
+    xn, un = model_based.collect_rollouts(step, pd, x0, 0.0, 1, key)
+    nominal = pd.replace(x_bar=xn[0], u_bar=un[0])
+    xs, us = model_based.collect_rollouts(step, nominal, x0, 0.02, 512, jax.random.fold_in(key, 1))
+    xh, uh = model_based.collect_rollouts(step, nominal, x0, 0.02, 64, jax.random.fold_in(key, 2))
+    fit = linear_models.fit_linear_dynamics(xs, us)
+    A, B = ilqr.exact_linearization(lambda x, u, t: step(x, u))(xn[0], un[0], None, None)
+    exact = (xn[0, 1:] + jnp.einsum("tij,ntj->nti", A, xh[:, :-1] - xn[0, :-1])
+             + jnp.einsum("tij,ntj->nti", B, uh - un[0]))
+    rms = lambda e: jnp.sqrt(jnp.mean(e**2, axis=(0, 1)))
+    truth = xh[:, 1:]
+    return (rms(linear_models.predict(fit, xh, uh) - truth), rms(exact - truth),
+            rms(xn[0, 1:] - truth), jnp.max(jnp.abs(fit.B - B)) / jnp.max(jnp.abs(B)))
+
+  fit_err, exact_err, spread, b_err = map(np.asarray, jax.jit(run)(evaluation.evaluation_keys(1)[0]))
+  # Per state component [q, theta, q', theta']: measured fit 1e-7..3e-5, exact 7e-8..2.4e-5,
+  # spread of the rollouts about the nominal 2e-3..4e-2.
+  assert np.all(fit_err < 2.0 * exact_err + 1e-5), (fit_err, exact_err)
+  assert np.all(fit_err < 1e-2 * spread), (fit_err, spread)
+  assert b_err < 1e-2, b_err  # measured 6e-4
+
+
+def test_ilqr_with_exact_jacobians_solves_nominal_reach():
+  # TASK_SPEC's success test on 3 reach episodes in torque mode, no learning: one iLQR from the
+  # episode's start, executed as its time-varying linear controller.
+  env = env_lib.SeaEnv(env_lib.EnvConfig(task="reach", action_mode="torque"))
+  planner = model_based.make_planner(env)
+  planned = model_based.PlanningWrapper(env, planner)
+  policy = evaluation.state_policy(model_based.make_ilqr_policy(env))
+  result = jax.jit(lambda: evaluation.evaluate(planned, policy, num_episodes=3))()
+  assert bool(np.all(result.success)), result.summary()
+  assert float(np.median(result.final_error)) < 1e-3, result.summary()  # measured ~5e-6

@@ -393,7 +393,7 @@ def _backward_pass(d: _Derivatives, u: jax.Array, mu: jax.Array, lower: jax.Arra
   return _Backward(k=k, K=K, dV=jnp.sum(dV, axis=0), ok=ok)
 
 
-def _forward_pass(dynamics, cost, x_bar, u_bar, k, K, alpha, lower, upper):
+def _forward_pass(dynamics, cost, x0, x_bar, u_bar, k, K, alpha, lower, upper):
   def body(x, inp):
     xb, ub, kt, Kt, t = inp
     u = jnp.clip(ub + alpha * kt + Kt @ (x - xb), lower, upper)
@@ -401,8 +401,8 @@ def _forward_pass(dynamics, cost, x_bar, u_bar, k, K, alpha, lower, upper):
     return x1, (x1, u)
 
   T = u_bar.shape[0]
-  _, (xs, us) = jax.lax.scan(body, x_bar[0], (x_bar[:-1], u_bar, k, K, jnp.arange(T)))
-  x = jnp.concatenate([x_bar[:1], xs])
+  _, (xs, us) = jax.lax.scan(body, x0, (x_bar[:-1], u_bar, k, K, jnp.arange(T)))
+  x = jnp.concatenate([x0[None], xs])
   return x, us, trajectory_cost(cost, x, us)
 
 
@@ -411,6 +411,7 @@ class _State(NamedTuple):
   u: jax.Array
   cost: jax.Array
   deriv: _Derivatives
+  fresh: jax.Array  # deriv is the linearization at (x, u)
   mu: jax.Array
   dmu: jax.Array
   iteration: jax.Array
@@ -422,69 +423,73 @@ class _State(NamedTuple):
   forward_passes: jax.Array
 
 
-def ilqr(dynamics: DynamicsFn, cost: Cost, x0: ArrayLike, u_init: ArrayLike,
-         limits: tuple[ArrayLike, ArrayLike], config: Optional[ILQRConfig] = None, *,
-         linearize: Optional[LinearizeFn] = None, rng: Optional[jax.Array] = None,
-         gains_init: Optional[ArrayLike] = None) -> ILQRResult:
-  """Control-limited iLQR from `x0` and initial controls `u_init` (see the module docstring).
+def ilqr(dynamics: DynamicsFn, cost: Cost, x0: ArrayLike,
+         init: ArrayLike | LinearController, limits: tuple[ArrayLike, ArrayLike],
+         config: Optional[ILQRConfig] = None, *, linearize: Optional[LinearizeFn] = None,
+         rng: Optional[jax.Array] = None) -> ILQRResult:
+  """Control-limited iLQR from `x0` (see the module docstring).
 
   Args:
     dynamics: `f(x [n], u [m], t []) -> x' [n]`, used by the forward passes (and, by default,
       differentiated for `A_t, B_t`).
     cost: running and final cost (`quadratic_cost` or any twice-differentiable pair).
     x0: `[n]` start state.
-    u_init: `[T, m]` initial controls (clipped into the limits); the initial nominal trajectory
-      is their open-loop rollout.
+    init: the initial nominal: `[T, m]` controls (rolled out open loop), or a `LinearController`
+      (rolled out in closed loop from `x0`, e.g. a PD around a reference, which keeps the first
+      nominal of an unstable system near the reference; its `K` is also the first `gains` given
+      to `linearize`).
     limits: `(lower, upper)`, each `[m]` (use `+-inf` for an unconstrained control).
     config: settings; `ILQRConfig()` if None.
     linearize: `linearize(x [T+1, n], u [T, m], K [T, m, n], rng) -> (A, B)`; None:
       `exact_linearization(dynamics)`. Fitted models plug in here (e.g. rollouts of the current
       controller plus noise, fitted by `linear_models.fit_linear_dynamics`).
     rng: key passed (split) to `linearize`; only needed by a stochastic one.
-    gains_init: `[T, m, n]` feedback gains passed to the first `linearize` call (e.g. a
-      stabilizing PD for collecting rollouts of an unstable system); zeros if None.
 
   Returns:
     `ILQRResult` with the optimized trajectory and its `LinearController`.
   """
   config = config or ILQRConfig()
   x0 = jnp.asarray(x0)
-  lower, upper = (jnp.asarray(b, x0.dtype) for b in limits)
-  u = jnp.clip(jnp.asarray(u_init, x0.dtype), lower, upper)
-  T, m = u.shape
+  dtype = x0.dtype
+  lower, upper = (jnp.asarray(b, dtype) for b in limits)
   n = x0.shape[0]
+  if isinstance(init, LinearController):
+    T, m = init.u_bar.shape
+    start = jax.tree.map(lambda a: jnp.asarray(a, dtype), init)
+  else:
+    u0 = jnp.asarray(init, dtype)
+    T, m = u0.shape
+    start = LinearController(x_bar=jnp.zeros((T + 1, n), dtype), u_bar=u0,
+                             k=jnp.zeros((T, m), dtype), K=jnp.zeros((T, m, n), dtype))
   linearize = linearize or exact_linearization(dynamics)
   rng = jax.random.PRNGKey(0) if rng is None else rng
-  gains = (jnp.zeros((T, m, n), x0.dtype) if gains_init is None
-           else jnp.asarray(gains_init, x0.dtype))
-  alphas = jnp.asarray(10.0 ** np.linspace(0.0, -3.0, config.line_search_steps), x0.dtype)
+  alphas = jnp.asarray(10.0 ** np.linspace(0.0, -3.0, config.line_search_steps), dtype)
   f = config.mu_factor
 
-  def derivatives(x, u, gains, rng):
-    A, B = linearize(x, u, gains, rng)
-    return _Derivatives(A, B, *_cost_derivatives(cost, x, u))
-
-  def backward(s: _State, mu):
-    return _backward_pass(s.deriv, s.u, mu, lower, upper, config.box_qp_iterations)
+  def backward(deriv, u, mu):
+    return _backward_pass(deriv, u, mu, lower, upper, config.box_qp_iterations)
 
   def body(s: _State) -> _State:
-    bp = backward(s, s.mu)
+    # The linearization is traced once, at the end of the body: the first iteration only
+    # linearizes the initial nominal (its backward and forward results are discarded).
+    bp = backward(s.deriv, s.u, s.mu)
+    ok = s.fresh & bp.ok
     step = jnp.mean(jnp.max(jnp.abs(bp.k) / (jnp.abs(s.u) + 1.0), axis=-1))
-    small_step = bp.ok & (step < config.grad_tolerance) & (s.mu < 1e-5)
+    small_step = ok & (step < config.grad_tolerance) & (s.mu < 1e-5)
 
-    xs, us, costs = jax.vmap(
-        lambda a: _forward_pass(dynamics, cost, s.x, s.u, bp.k, bp.K, a, lower, upper))(alphas)
+    xs, us, costs = jax.vmap(lambda a: _forward_pass(dynamics, cost, x0, s.x, s.u, bp.k, bp.K, a,
+                                                     lower, upper))(alphas)
     expected = -(alphas * bp.dV[0] + alphas**2 * bp.dV[1])
     actual = s.cost - costs
     ratio = jnp.where(expected > 0, actual / jnp.where(expected > 0, expected, 1.0),
                       jnp.sign(actual))
     good = jnp.isfinite(costs) & (ratio > config.min_reduction_ratio) & (actual > 0)
-    accept = bp.ok & ~small_step & jnp.any(good)
+    accept = ok & ~small_step & jnp.any(good)
     i = jnp.argmax(good)
     x_new = jnp.where(accept, xs[i], s.x)
     u_new = jnp.where(accept, us[i], s.u)
     cost_new = jnp.where(accept, costs[i], s.cost)
-    gains_new = jnp.where(bp.ok, bp.K, s.gains)
+    gains = jnp.where(ok, bp.K, s.gains)
 
     # Tassa's schedule: shrink mu faster after each success, grow it faster after each failure.
     dmu_down = jnp.minimum(s.dmu / f, 1.0 / f)
@@ -492,30 +497,39 @@ def ilqr(dynamics: DynamicsFn, cost: Cost, x0: ArrayLike, u_init: ArrayLike,
     dmu_up = jnp.maximum(s.dmu * f, f)
     mu_up = jnp.maximum(s.mu * dmu_up, config.mu_min)
     success = accept | small_step
-    mu = jnp.where(success, mu_down, mu_up)
-    dmu = jnp.where(success, dmu_down, dmu_up)
+    mu = jnp.where(s.fresh, jnp.where(success, mu_down, mu_up), s.mu)
+    dmu = jnp.where(s.fresh, jnp.where(success, dmu_down, dmu_up), s.dmu)
 
+    relinearize = accept | ~s.fresh
     rng, key = jax.random.split(s.rng)
-    deriv = jax.lax.cond(accept, lambda: derivatives(x_new, u_new, gains_new, key),
-                         lambda: s.deriv)
+    deriv = jax.lax.cond(
+        relinearize,
+        lambda: _Derivatives(*linearize(x_new, u_new, gains, key),
+                             *_cost_derivatives(cost, x_new, u_new)),
+        lambda: s.deriv)
     small_improvement = accept & (actual[i] < config.tolerance * (1.0 + jnp.abs(s.cost)))
     converged = small_step | small_improvement
     done = converged | (mu > config.mu_max)
-    return _State(x=x_new, u=u_new, cost=cost_new, deriv=deriv, mu=mu, dmu=dmu,
-                  iteration=s.iteration + 1, done=done, converged=converged, gains=gains_new,
-                  rng=rng, linearizations=s.linearizations + accept.astype(jnp.int32),
-                  forward_passes=s.forward_passes + bp.ok.astype(jnp.int32) * (~small_step))
+    return _State(x=x_new, u=u_new, cost=cost_new, deriv=deriv, fresh=jnp.ones((), bool), mu=mu,
+                  dmu=dmu, iteration=s.iteration + s.fresh.astype(jnp.int32), done=done,
+                  converged=converged, gains=gains, rng=rng,
+                  linearizations=s.linearizations + relinearize.astype(jnp.int32),
+                  forward_passes=s.forward_passes + (ok & ~small_step).astype(jnp.int32))
 
   def cond(s: _State):
     return (~s.done) & (s.iteration < config.max_iterations)
 
-  x = rollout(dynamics, x0, u)
-  rng, key = jax.random.split(rng)
+  x, u, c = _forward_pass(dynamics, cost, x0, start.x_bar, start.u_bar, start.k, start.K,
+                          jnp.ones((), dtype), lower, upper)
   zero = jnp.zeros((), jnp.int32)
-  s = _State(x=x, u=u, cost=trajectory_cost(cost, x, u), deriv=derivatives(x, u, gains, key),
-             mu=jnp.asarray(config.mu_init, x0.dtype), dmu=jnp.ones((), x0.dtype),
-             iteration=zero, done=jnp.zeros((), bool), converged=jnp.zeros((), bool),
-             gains=gains, rng=rng, linearizations=zero + 1, forward_passes=zero)
+  zeros = lambda *shape: jnp.zeros(shape, dtype)
+  deriv = _Derivatives(A=zeros(T, n, n), B=zeros(T, n, m), lx=zeros(T, n), lu=zeros(T, m),
+                       lxx=zeros(T, n, n), luu=jnp.broadcast_to(jnp.eye(m, dtype=dtype), (T, m, m)),
+                       lux=zeros(T, m, n), fx=zeros(n), fxx=zeros(n, n))
+  s = _State(x=x, u=u, cost=c, deriv=deriv, fresh=jnp.zeros((), bool),
+             mu=jnp.asarray(config.mu_init, dtype), dmu=jnp.ones((), dtype), iteration=zero,
+             done=jnp.zeros((), bool), converged=jnp.zeros((), bool), gains=start.K, rng=rng,
+             linearizations=zero, forward_passes=zero)
   s = jax.lax.while_loop(cond, body, s)
 
   # The controller's gains: a backward pass at the final trajectory (its derivatives are current),
@@ -527,9 +541,9 @@ def ilqr(dynamics: DynamicsFn, cost: Cost, x0: ArrayLike, u_init: ArrayLike,
   def final_body(c):
     mu, _ = c
     mu = jnp.maximum(mu * f, config.mu_min)
-    return mu, backward(s, mu)
+    return mu, backward(s.deriv, s.u, mu)
 
-  mu, bp = jax.lax.while_loop(final_cond, final_body, (s.mu, backward(s, s.mu)))
+  mu, bp = jax.lax.while_loop(final_cond, final_body, (s.mu, backward(s.deriv, s.u, s.mu)))
   controller = LinearController(x_bar=s.x, u_bar=s.u, k=bp.k, K=bp.K)
   return ILQRResult(x=s.x, u=s.u, controller=controller, cost=s.cost, iterations=s.iteration,
                     converged=s.converged, mu=mu, linearizations=s.linearizations,
