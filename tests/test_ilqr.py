@@ -272,10 +272,12 @@ def test_fitted_arm_model_predicts_like_exact_jacobians():
     x_ref, u_ref = model_based.reference_from_links(env, q_ref)
     x0 = model_based.arm_state(env, state.pipeline_state)
     pd = model_based.initial_controller(env, x_ref, u_ref)
-    xn, un = model_based.collect_rollouts(step, pd, x0, 0.0, 1, key)
-    nominal = pd.replace(x_bar=xn[0], u_bar=un[0])
-    xs, us = model_based.collect_rollouts(step, nominal, x0, 0.02, 512, jax.random.fold_in(key, 1))
-    xh, uh = model_based.collect_rollouts(step, nominal, x0, 0.02, 64, jax.random.fold_in(key, 2))
+    # One batch (one traced rollout loop): the PD's noise-free nominal, 512 rollouts to fit,
+    # 64 fresh ones to test on, all with the same PD feedback around the reference.
+    noise = jnp.concatenate([jnp.zeros(1), jnp.full(512 + 64, 0.02)])
+    xa, ua = model_based.collect_rollouts(step, pd, x0, noise, 1 + 512 + 64, key)
+    xn, un = xa[:1], ua[:1]
+    xs, us, xh, uh = xa[1:513], ua[1:513], xa[513:], ua[513:]
     fit = linear_models.fit_linear_dynamics(xs, us)
     A, B = ilqr.exact_linearization(lambda x, u, t: step(x, u))(xn[0], un[0], None, None)
     exact = (xn[0, 1:] + jnp.einsum("tij,ntj->nti", A, xh[:, :-1] - xn[0, :-1])

@@ -6,10 +6,12 @@ Modules:
   `wrappers`: Brax's training wrappers with a fresh auto-reset.
   `randomization`: domain randomization in Brax's signature.
   `baselines`: the classical PD along a quintic reference as an env policy.
+  `model_based`: the arm's Markov state, an exact differentiable control step, iLQR planned per
+    episode as an env policy (exact or fitted linearizations).
   `gym`: Gymnasium env and vector env (imported on its own: `import sea_jax.envs.gym` registers
     `sea_jax/Reach-v1` and `sea_jax/Seed-v1`).
 """
 
-from sea_jax.envs import baselines, env, evaluation, randomization, wrappers
+from sea_jax.envs import baselines, env, evaluation, model_based, randomization, wrappers
 
-__all__ = ["baselines", "env", "evaluation", "randomization", "wrappers"]
+__all__ = ["baselines", "env", "evaluation", "model_based", "randomization", "wrappers"]

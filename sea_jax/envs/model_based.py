@@ -266,7 +266,7 @@ def collect_rollouts(step: Callable[[jax.Array, jax.Array], jax.Array],
     step: `step(x, a) -> x'` (`make_step_fn(env)`).
     controller: `[T, ...]` controller.
     x0: `[n]` start state (or `[num_rollouts, n]`, one per rollout).
-    noise: action noise standard deviation (of the torque limit).
+    noise: action noise standard deviation (of the torque limit), `[]` or `[num_rollouts]`.
     num_rollouts: rollouts (static).
     rng: key.
 
@@ -274,8 +274,9 @@ def collect_rollouts(step: Callable[[jax.Array, jax.Array], jax.Array],
     `(x [num_rollouts, T+1, n], u [num_rollouts, T, m])`, the applied (clipped) actions.
   """
   lower, upper = action_limits(controller.u_bar.dtype)
-  eps = noise * jax.random.normal(rng, (num_rollouts,) + controller.u_bar.shape,
-                                  controller.u_bar.dtype)
+  noise = jnp.broadcast_to(jnp.asarray(noise, controller.u_bar.dtype), (num_rollouts,))
+  eps = noise[:, None, None] * jax.random.normal(rng, (num_rollouts,) + controller.u_bar.shape,
+                                                 controller.u_bar.dtype)
   x0 = jnp.broadcast_to(x0, (num_rollouts,) + controller.x_bar.shape[1:])
 
   def one(x0, eps_i):
