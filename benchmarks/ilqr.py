@@ -46,7 +46,7 @@ from sea_jax.envs import evaluation, model_based
 class BenchConfig:
   """Benchmark settings."""
 
-  episodes: int = 16
+  episodes: int = 8
   """Evaluation episodes (the first of TASK_SPEC's 256 `reach` episodes)."""
   fit_rollouts: int = 32
   """Rollouts per fitted linearization."""

@@ -51,7 +51,7 @@ site. Settings are a frozen `ILQRConfig`, validated on the host.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Optional, Protocol
+from typing import Callable, NamedTuple, Optional, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -78,8 +78,8 @@ class LinearizeFn(Protocol):
 class Cost(NamedTuple):
   """A trajectory cost: `sum_t running(x_t, u_t, t) + final(x_T)`."""
 
-  running: callable  # (x [n], u [m], t []) -> []
-  final: callable  # (x [n]) -> []
+  running: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # (x [n], u [m], t []) -> []
+  final: Callable[[jax.Array], jax.Array]  # (x [n]) -> []
 
 
 @dataclasses.dataclass(frozen=True)
