@@ -49,6 +49,50 @@ def test_spring_laws_torque_energy_inverse():
   np.testing.assert_allclose(dynamics.spring_deflection(law, tau), delta, rtol=1e-4, atol=1e-6)
 
 
+def _four_laws():
+  return dynamics.SpringLaw.create([500.0, 537.0, 521.0, 400.0],
+                                   ["linear", "hardening", "softening", "deadzone"],
+                                   [0.0, 2000.0, 0.2, 0.01])
+
+
+def test_spring_laws_at_negative_deflections_and_inside_the_dead_zone():
+  law = _four_laws()
+  # Hand-worked, each law on the other side of rest:
+  #   linear:    500 * (-0.03)                         = -15
+  #   hardening: 537 * 0.05 + 2000 * 0.05^3            = 26.85 + 0.25 = 27.1
+  #   softening: 521 * 0.2 * tanh(-0.1 / 0.2)          = -104.2 * 0.462117 = -48.1526
+  #   deadzone:  400 * (-0.025 - (-0.01))              = 400 * (-0.015) = -6
+  tau = dynamics.spring_torque(law, jnp.array([-0.03, 0.05, -0.1, -0.025]))
+  np.testing.assert_allclose(tau, [-15.0, 27.1, -48.1526, -6.0], rtol=1e-4)
+  # Inside the dead zone (|delta| <= p = 0.01) the spring carries nothing, on either side; at its
+  # edge it starts from zero: 400 * (0.011 - 0.01) = 0.4 Nm.
+  dz = dynamics.SpringLaw.create([400.0], "deadzone", 0.01)
+  for d, want in ((0.005, 0.0), (-0.005, 0.0), (0.0, 0.0), (0.01, 0.0), (0.011, 0.4),
+                  (-0.011, -0.4)):
+    np.testing.assert_allclose(dynamics.spring_torque(dz, jnp.array([d])), [want], atol=1e-5)
+  # Energy stored inside the dead zone is zero too; outside 0.5 * 400 * 0.015^2 = 0.045 J.
+  np.testing.assert_allclose(dynamics.spring_energy(dz, jnp.array([0.005])), 0.0, atol=1e-9)
+  np.testing.assert_allclose(dynamics.spring_energy(dz, jnp.array([-0.025])), 0.045, rtol=1e-5)
+
+
+def test_every_spring_law_is_odd():
+  """spring(-delta) = -spring(delta) and U(-delta) = U(delta), across each law's regimes."""
+  law = _four_laws()
+  # Deflections from inside the dead zone to deep in the softening saturation (0.6 rad = 3 p).
+  mags = jnp.array([0.004, 0.01, 0.02, 0.07, 0.25, 0.6])
+  delta = jnp.stack([mags] * 4, axis=-1)  # [6, 4]: every law at every magnitude
+  tau_pos = dynamics.spring_torque(law, delta)
+  tau_neg = dynamics.spring_torque(law, -delta)
+  np.testing.assert_allclose(tau_neg, -tau_pos, rtol=1e-6, atol=1e-6)
+  assert np.all(np.asarray(tau_pos)[:, :3] > 0)  # every law but the dead zone pushes back
+  np.testing.assert_allclose(dynamics.spring_energy(law, -delta),
+                             dynamics.spring_energy(law, delta), rtol=1e-6)
+  # The inverse law inverts the law on the negative side too (outside the dead zone, rows 2:,
+  # where the dead-zone law is invertible at all).
+  np.testing.assert_allclose(dynamics.spring_deflection(law, tau_neg[2:]), -delta[2:], rtol=1e-4,
+                             atol=1e-6)
+
+
 @pytest.mark.parametrize("kw, match", [
     (dict(stiffness=[0.0]), "stiffness"),
     (dict(stiffness=[-5.0]), "stiffness"),
