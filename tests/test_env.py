@@ -15,7 +15,7 @@ from sea_jax.sim import dynamics, model
 from sea_jax.envs import env as env_lib, randomization, wrappers
 
 MJX_NATIVE_ATOL = 2e-3  # rad: float32 MJX against float64 mj_step over 1 s under torque
-SPRING_ATOL = 1e-3  # Nm: applied spring torque against dynamics.spring_torque (float32)
+SPRING_ATOL = 1e-3  # Nm: applied spring torque against the hand-worked law (float32)
 
 
 @pytest.fixture(scope="module")
@@ -52,27 +52,106 @@ def test_mjx_matches_native_mujoco():
   np.testing.assert_allclose(ours, native, atol=MJX_NATIVE_ATOL)
 
 
-@pytest.mark.parametrize("kind, param", [("linear", 0.0), ("hardening", 3000.0),
-                                         ("softening", 0.05), ("deadzone", 0.01)])
+# TASK_SPEC's arm, written out here (not read from the code): the seed preset's table.
+SPEC_K = (500.0, 537.0, 521.0)  # Nm/rad, joints 1-3
+SPEC_BODIES = {  # name: (parent, pos in parent, mass, COM, diag inertia)
+    "rotor1": ("world", (0, 0, 0), 0.5, (0, 0, 0.1), (1, 1, 1)),
+    "link1": ("world", (0, 0, 0), 1.0, (0, 0, 0.55), (1, 0.083, 1)),  # the platform
+    "rotor2": ("link1", (0, 0.05, 1), 0.5, (0, 0.1, 0), (1, 1, 0.083)),
+    "link2": ("link1", (0, 0, 1), 1.0, (0, -0.1, 0.5), (1, 0.083, 1)),  # the lower link
+    "rotor3": ("link2", (0, 0, 1), 0.5, (0, 0.1, 0), (1, 1, 0.083)),
+    "link3": ("link2", (0, -0.05, 1), 1.0, (0, 0, 0.5), (1, 0.33, 1)),  # the upper link
+}
+SPEC_AXES = {"1": (0, 0, 1), "2": (0, 1, 0), "3": (0, 1, 0)}  # base yaw z; shoulder, elbow y
+
+
+def test_model_has_task_spec_parameters():
+  """The hidden parameters of the model the env simulates, against TASK_SPEC's table."""
+  e = env_lib.SeaEnv(env_lib.EnvConfig(task="seed"))
+  m = e.mj_model
+  for name, (parent, pos, mass, com, inertia) in SPEC_BODIES.items():
+    b = m.body(name)
+    assert m.body(int(b.parentid[0])).name == parent, name
+    np.testing.assert_allclose(b.pos, pos, atol=1e-12, err_msg=name)
+    np.testing.assert_allclose(b.quat, [1, 0, 0, 0], atol=1e-12, err_msg=name)  # no rotation
+    np.testing.assert_allclose(b.mass, mass, rtol=1e-12, err_msg=name)
+    np.testing.assert_allclose(b.ipos, com, atol=1e-12, err_msg=name)
+    np.testing.assert_allclose(b.inertia, inertia, rtol=1e-12, err_msg=name)
+    np.testing.assert_allclose(b.iquat, [1, 0, 0, 0], atol=1e-12, err_msg=name)
+  for i, axis in SPEC_AXES.items():
+    for joint, body, damping in ((f"theta{i}", f"rotor{i}", 0.1), (f"q{i}", f"link{i}", 0.01)):
+      j = m.joint(joint)
+      assert m.body(int(j.bodyid[0])).name == body and j.type[0] == mujoco.mjtJoint.mjJNT_HINGE
+      np.testing.assert_allclose(j.axis, axis, atol=1e-12, err_msg=joint)
+      np.testing.assert_allclose(j.pos, 0.0, atol=1e-12, err_msg=joint)  # hinge at body origin
+      np.testing.assert_allclose(m.dof_damping[j.dofadr[0]], damping, rtol=1e-12, err_msg=joint)
+    # The spring: stiffness K_i on theta_i - q_i, at rest at zero deflection.
+    t = m.tendon(f"spring{i}").id
+    np.testing.assert_allclose(m.tendon_stiffness[t], SPEC_K[int(i) - 1], rtol=1e-12)
+    np.testing.assert_allclose(m.tendon_lengthspring[t], 0.0, atol=1e-12)
+    wraps = range(m.tendon_adr[t], m.tendon_adr[t] + m.tendon_num[t])
+    assert {(m.joint(int(m.wrap_objid[w])).name, m.wrap_prm[w]) for w in wraps} == {
+        (f"theta{i}", 1.0), (f"q{i}", -1.0)}
+    np.testing.assert_allclose(m.actuator(f"motor{i}").ctrlrange, [-100, 100])
+  np.testing.assert_allclose(m.opt.timestep, 0.001)
+  np.testing.assert_allclose(m.opt.gravity, [0, 0, -9.81])
+  assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT  # no contacts
+  assert m.nbody == 7 and m.njnt == 6 and m.nu == 3
+  # The values the env steps with (its randomizable system) are the same ones.
+  np.testing.assert_allclose(e.sys.stiffness, SPEC_K)
+  np.testing.assert_allclose(e.sys.link_mass, [1, 1, 1])
+  np.testing.assert_allclose(e.sys.rotor_inertia, [SPEC_BODIES[f"rotor{i}"][4] for i in "123"],
+                             rtol=1e-6)
+  np.testing.assert_allclose(e.sys.link_inertia, [SPEC_BODIES[f"link{i}"][4] for i in "123"],
+                             rtol=1e-6)
+  np.testing.assert_allclose(e.sys.rotor_damping, 0.1, rtol=1e-6)
+  np.testing.assert_allclose(e.sys.link_damping, 0.01, rtol=1e-6)
+  assert e.dt == pytest.approx(0.01)  # 100 Hz control over 1 ms physics
+
+
+# Hand-worked spring torques at the deflection delta = theta - q = (0.03, -0.06, 0.09) rad with
+# TASK_SPEC's K = (500, 537, 521) Nm/rad (the torques at -delta are their negatives):
+SPRING_CASES = {
+    # K delta: 500 * 0.03 = 15; 537 * -0.06 = -32.22; 521 * 0.09 = 46.89.
+    ("linear", 0.0): (15.0, -32.22, 46.89),
+    # K delta + p delta^3, p = 3000: 15 + 0.081; -32.22 - 0.648; 46.89 + 2.187.
+    ("hardening", 3000.0): (15.081, -32.868, 49.077),
+    # K p tanh(delta / p), p = 0.05: 25 tanh(0.6) = 25 * 0.537050; 26.85 tanh(-1.2) =
+    # 26.85 * -0.833655; 26.05 tanh(1.8) = 26.05 * 0.946806.
+    ("softening", 0.05): (13.426239, -22.383626, 24.664297),
+    # K (delta - clip(delta, -p, p)), p = 0.01: 500 * 0.02; 537 * -0.05; 521 * 0.08.
+    ("deadzone", 0.01): (10.0, -26.85, 41.68),
+}
+
+
+@pytest.mark.parametrize("kind, param", sorted(SPRING_CASES))
 def test_simulator_applies_the_spring_law(kind, param):
   cfg = env_lib.EnvConfig(task="seed", action_mode="torque", substeps=1, backend="mjx", arm=model.ArmConfig(
       spring_kind=(kind,) * 3, spring_param=(param,) * 3))
   e = env_lib.SeaEnv(cfg)
   s = e.reset(jax.random.PRNGKey(0))
-  idx = e.index
+  m = e.mj_model
+  adr = lambda kind, attr: jnp.array([getattr(m.joint(f"{kind}{i}"), attr)[0] for i in "123"])
   q = jnp.array([0.2, -0.5, 0.4])
-  theta = q + jnp.array([0.03, -0.06, 0.09])
-  data = s.pipeline_state.replace(qpos=s.pipeline_state.qpos.at[idx.q_qpos].set(q)
-                                  .at[idx.theta_qpos].set(theta))
-  expect = dynamics.spring_torque(cfg.arm.spring_law(), theta - q)
-  # What the simulator applies: passive force (tendon springs) plus applied force (nonlinear laws),
-  # at rest so that damping contributes nothing.
-  stepped = jax.jit(e.step)(s.replace(pipeline_state=data), jnp.zeros(3))
-  fwd = mjx.forward(e._backend.with_system(idx, e.sys, e._linear), stepped.pipeline_state.replace(
-      qpos=data.qpos, qvel=jnp.zeros_like(data.qvel)))
-  applied = fwd.qfrc_passive + stepped.pipeline_state.qfrc_applied
-  np.testing.assert_allclose(applied[idx.q_dof], expect, atol=SPRING_ATOL)
-  np.testing.assert_allclose(applied[idx.theta_dof], -expect, atol=SPRING_ATOL)
+
+  @jax.jit
+  def applied_force(sign):
+    theta = q + sign * jnp.array([0.03, -0.06, 0.09])
+    data = s.pipeline_state.replace(qpos=s.pipeline_state.qpos.at[adr("q", "qposadr")].set(q)
+                                    .at[adr("theta", "qposadr")].set(theta))
+    # What the simulator applies: passive force (tendon springs) plus applied force (nonlinear
+    # laws), at rest so that damping contributes nothing.
+    stepped = e.step(s.replace(pipeline_state=data), jnp.zeros(3))
+    fwd = mjx.forward(e._backend.with_system(e.index, e.sys, e._linear),
+                      stepped.pipeline_state.replace(qpos=data.qpos,
+                                                     qvel=jnp.zeros_like(data.qvel)))
+    return fwd.qfrc_passive + stepped.pipeline_state.qfrc_applied
+
+  for sign in (1.0, -1.0):  # both sides of rest; one compilation
+    expect = sign * np.array(SPRING_CASES[(kind, param)])
+    applied = np.asarray(applied_force(jnp.float32(sign)))
+    np.testing.assert_allclose(applied[adr("q", "dofadr")], expect, atol=SPRING_ATOL)
+    np.testing.assert_allclose(applied[adr("theta", "dofadr")], -expect, atol=SPRING_ATOL)
 
 
 def test_brax_contract_shapes_and_finiteness(env):
@@ -88,14 +167,44 @@ def test_brax_contract_shapes_and_finiteness(env):
   for k in ("success", "final_error", "within_tolerance", "error_0", "blowup", "reward/error"):
     assert k in s2.metrics
   assert jnp.all(jnp.isfinite(s2.obs)) and jnp.all(jnp.isfinite(s2.reward))
-  # The observation's documented slices.
-  js = jax.vmap(env.joint_state)(s2.pipeline_state)
-  np.testing.assert_allclose(s2.obs[:, 3:6], jnp.sin(js["q"]), atol=1e-6)
-  np.testing.assert_allclose(s2.obs[:, 18:21] * env_lib.REACH_HALF_WIDTH, s2.info["goal"],
-                             atol=1e-5)
-  np.testing.assert_allclose(s2.obs[:, 21], 1 / 20, atol=1e-6)
   # The physics advanced by one control step of 10 ms.
   np.testing.assert_allclose(s2.pipeline_state.time, 0.01, atol=1e-6)
+
+
+def test_observation_slices(env):
+  """Every documented slice of the observation, computed here from the MuJoCo state by name."""
+  # Starts and goals chosen so that the base yaw error wraps: 3.0 - (-3.0) = 6.0 rad is
+  # 6.0 - 2 pi = -0.2832 rad the short way.
+  q0 = jnp.array([[3.0, -0.4, 0.6], [-1.0, 1.2, -0.9], [0.2, 0.0, 0.3]])
+  goal = jnp.array([[-3.0, 0.5, -0.2], [1.5, -1.0, 1.1], [0.2, 0.1, -0.3]])
+  s = jax.vmap(env.reset_to)(q0, goal)
+  step = jax.jit(jax.vmap(env.step))
+  actions = jnp.array([[0.9, -0.5, 0.7], [-0.3, 0.8, -0.6], [0.5, 0.5, -0.5]])
+  for _ in range(3):
+    s = step(s, actions)
+  m = env.mj_model
+  adr = lambda kind, attr: [getattr(m.joint(f"{kind}{i}"), attr)[0] for i in "123"]
+  qpos, qvel = np.asarray(s.pipeline_state.qpos), np.asarray(s.pipeline_state.qvel)
+  q, theta = qpos[:, adr("q", "qposadr")], qpos[:, adr("theta", "qposadr")]
+  qd, thetad = qvel[:, adr("q", "dofadr")], qvel[:, adr("theta", "dofadr")]
+  g = np.asarray(goal)
+  err = q - g
+  err[:, 0] = (err[:, 0] + np.pi) % (2 * np.pi) - np.pi
+  assert abs(err[0, 0]) < 0.5 and abs(q[0, 0] - g[0, 0]) > 5.0  # env 0's yaw error wrapped
+  obs = np.asarray(s.obs)
+  K = np.array([500.0, 537.0, 521.0])  # TASK_SPEC's stiffness, Nm/rad; torque limit 100 Nm
+  half_width = np.array([np.pi, np.pi / 2, np.pi / 2])  # TASK_SPEC's reach box B
+  np.testing.assert_allclose(obs[:, 0:3], err, atol=1e-5)
+  np.testing.assert_allclose(obs[:, 3:6], np.sin(q), atol=1e-6)
+  np.testing.assert_allclose(obs[:, 6:9], np.cos(q), atol=1e-6)
+  np.testing.assert_allclose(obs[:, 9:12] * 10, qd, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(obs[:, 12:15] * 100.0, K * (theta - q), rtol=1e-4, atol=1e-4)
+  np.testing.assert_allclose(obs[:, 15:18] * 10, thetad, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(obs[:, 18:21], g / half_width, atol=1e-6)
+  np.testing.assert_allclose(obs[:, 21], 3 / 20, atol=1e-6)  # 3 of the episode's 20 steps
+  # The state moved, so that none of these compares zeros with zeros.
+  for x in (qd, thetad, theta - q):
+    assert np.abs(x).min(axis=1).max() > 1e-3 and np.abs(x).max() > 1e-2
 
 
 def test_no_recompilation_on_second_call(env):
@@ -123,6 +232,27 @@ def test_nan_and_out_of_range_actions(env):
   assert float(s2.done) == 0.0
 
 
+def test_blowup_during_a_step_keeps_the_last_finite_state():
+  # Rotors of 1e-4 kg m^2 on K = 500 Nm/rad springs ring at sqrt(500 / 1e-4) = 2236 rad/s, too
+  # fast for 1 ms steps: under 1 Nm the fastest joint reaches 0.3 rad/s in a control step (a
+  # normal step), under 100 Nm 31 rad/s (measured), beyond a max_speed of 20 rad/s.
+  light = model.ArmConfig(rotor_inertia=((1e-4,) * 3,) * 3)
+  e = env_lib.SeaEnv(env_lib.EnvConfig(task="seed", action_mode="torque", max_speed=20.0,
+                                       arm=light))
+  s = e.reset(jax.random.PRNGKey(0))
+  step = jax.jit(e.step)
+  s1 = step(s, jnp.full(3, 0.01))  # 1 Nm: a normal step
+  assert float(s1.done) == 0.0 and float(s1.metrics["blowup"]) == 0.0
+  s2 = step(s1, jnp.ones(3))
+  assert float(s2.done) == 1.0 and float(s2.metrics["blowup"]) == 1.0
+  assert float(s2.reward) == e.config.blowup_penalty
+  # The step's state is the one before it (time included), and so is its observation.
+  for new, old in zip(jax.tree.leaves(s2.pipeline_state), jax.tree.leaves(s1.pipeline_state)):
+    np.testing.assert_array_equal(new, old)
+  np.testing.assert_array_equal(s2.obs[:21], s1.obs[:21])
+  assert 0.1 < float(jnp.max(jnp.abs(s2.pipeline_state.qvel))) < 20.0
+
+
 def test_blowup_ends_episode_without_nan():
   e = env_lib.SeaEnv(env_lib.EnvConfig(task="seed", action_mode="torque", max_speed=50.0))
   s = e.reset(jax.random.PRNGKey(0))
@@ -131,6 +261,9 @@ def test_blowup_ends_episode_without_nan():
   s2 = jax.jit(e.step)(s.replace(pipeline_state=data), jnp.ones(3))
   assert float(s2.done) == 1.0 and float(s2.metrics["blowup"]) == 1.0
   assert float(s2.reward) == e.config.blowup_penalty
+  # The last finite state is kept, as documented: here the state the step started from.
+  for new, old in zip(jax.tree.leaves(s2.pipeline_state), jax.tree.leaves(data)):
+    np.testing.assert_array_equal(new, old)
   # NaN in the physics (MJX's failure mode) is caught the same way.
   data = s.pipeline_state.replace(qpos=s.pipeline_state.qpos.at[1].set(jnp.nan))
   s3 = jax.jit(e.step)(s.replace(pipeline_state=data), jnp.ones(3))

@@ -278,23 +278,52 @@ def test_forward_derivative_matches_finite_differences():
     np.testing.assert_allclose(derivative, (plus - minus) / (2 * eps), rtol=1e-5, atol=1e-8)
 
 
-def test_gradients_are_finite():
-  """Reverse mode through 100 steps of the double pendulum in float32, w.r.t. controls,
-  initial state and masses."""
-  m = _load("double_pendulum")
-  model = fused.put_model(m)
-  qpos0, qvel0 = _initial_state(m)
-  data = fused.make_data(model, qpos0, qvel0)
-  ctrl = jnp.asarray(_inputs(m, 100)[0], jnp.float32)
+def test_reverse_mode_matches_forward_mode_and_finite_differences():
+  """Reverse mode through 100 steps of the double pendulum, w.r.t. controls, initial state and
+  masses, per argument i: <J_i^T u, v_i> from jax.vjp equals <u, J_i v_i> from jax.jvp (reverse
+  mode is forward mode transposed) and the central finite difference of <u, f> along v_i (so
+  both are the true derivative a learner or an optimizer would use). Float64, so the agreement
+  is far below what a wrong derivative rule does."""
+  with jax.enable_x64(True):
+    m = _load("double_pendulum")
+    model = fused.put_model(m)
+    qpos0, qvel0 = _initial_state(m)
+    data = fused.make_data(model, qpos0, qvel0)
+    ctrl = jnp.asarray(_inputs(m, 100)[0])
 
-  def loss(ctrl, qpos, mass):
-    step = lambda d, u: (fused.step(model.replace(body_mass=mass), d.replace(ctrl=u)), None)
-    d = jax.lax.scan(step, data.replace(qpos=qpos), ctrl)[0]
-    return jnp.sum(d.qpos ** 2) + jnp.sum(d.qvel ** 2)
+    def final_state(ctrl, qpos, mass):
+      step = lambda d, u: (fused.step(model.replace(body_mass=mass), d.replace(ctrl=u)), None)
+      d = jax.lax.scan(step, data.replace(qpos=qpos), ctrl)[0]
+      return jnp.concatenate([d.qpos, d.qvel])
 
-  grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(ctrl, data.qpos, model.body_mass)
-  for g in grads:
-    assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
+    primals = (ctrl, data.qpos, model.body_mass)
+    rng = np.random.default_rng(3)
+    v = tuple(jnp.asarray(rng.standard_normal(x.shape)) for x in primals)
+    v = (v[0], v[1], v[2].at[0].set(0.0))  # the world body's mass does not matter
+    u = jnp.asarray(rng.standard_normal(2 * m.nv))
+    # The three tangents (v_0, 0, 0), (0, v_1, 0), (0, 0, v_2), stacked for one vmap.
+    tangents = tuple(jnp.stack([x if i == j else jnp.zeros_like(x) for j in range(3)])
+                     for i, x in enumerate(v))
+
+    @jax.jit
+    def reverse_and_fd(primals, u, tangents, eps=1e-6):
+      _, vjp = jax.vjp(final_state, *primals)
+      ju = vjp(u)  # J_i^T u per argument
+      reverse = jnp.stack([jnp.vdot(a, b) for a, b in zip(ju, v)])
+      along = lambda h: jax.vmap(lambda t: u @ final_state(
+          *(x + h * dx for x, dx in zip(primals, t))))(tangents)
+      return reverse, (along(eps) - along(-eps)) / (2 * eps), ju
+
+    @jax.jit
+    def forward(primals, u, tangents):
+      return jax.vmap(lambda t: jax.jvp(final_state, primals, t)[1])(tangents) @ u
+
+    reverse, fd, ju = reverse_and_fd(primals, u, tangents)
+    for g in ju:
+      assert g.dtype == jnp.float64 and np.all(np.isfinite(g)) and np.abs(g).max() > 0
+    assert np.all(np.abs(reverse) > 1e-3), reverse  # each argument matters
+    np.testing.assert_allclose(reverse, fd, rtol=1e-6)
+    np.testing.assert_allclose(reverse, forward(primals, u, tangents), rtol=1e-9)
 
 
 def test_partitioned_step_equals_the_plain_expressions():
@@ -393,8 +422,34 @@ def test_refuses_unsupported_feature(feature):
 
 
 def test_contacts_allowed_when_disabled_or_filtered():
+  """A ball that lies in the floor: where MuJoCo's contacts are disabled or the ball's are
+  filtered (contype = conaffinity = 0), MuJoCo finds no contact, the fused backend accepts the
+  model and steps it as mj_step does; with the filter removed it is refused (a contact would
+  matter there: MuJoCo finds one)."""
   floor = '<geom name="floor" type="plane" size="1 1 1"/></worldbody>'
-  fused.put_model(mujoco.MjModel.from_xml_string(
-      _xml(_FLOOR, flags='<flag contact="disable"/>').replace("</worldbody>", floor)))
-  fused.put_model(mujoco.MjModel.from_xml_string(
-      _xml('<geom size="0.1" contype="0" conaffinity="0"/>').replace("</worldbody>", floor)))
+  # The pendulum's body sits at z = 1 and swings its ball (radius 0.1, on the hinge axis 1 m
+  # down at pos 0 0 -1) through the floor at z = 0.
+  ball = '<geom name="ball" size="0.1" pos="0 0 -1" {}/>'
+  models = {
+      "disabled": _xml(ball.format(""), flags='<flag contact="disable"/>'),
+      "filtered": _xml(ball.format('contype="0" conaffinity="0"')),
+  }
+  for name, xml in models.items():
+    m = mujoco.MjModel.from_xml_string(xml.replace("</worldbody>", floor))
+    d = mujoco.MjData(m)
+    d.qpos[:] = [0.1]
+    mujoco.mj_forward(m, d)
+    assert d.ncon == 0, name
+    qpos_ref, qvel_ref = _mj_rollout(m, 200)
+    with jax.enable_x64(True):
+      qpos, qvel = _fused_rollout(m, 200)  # put_model accepts it
+    assert np.abs(qpos_ref - qpos_ref[0]).max() > 0.05, name  # it swings
+    np.testing.assert_array_less(np.abs(qpos - qpos_ref).max(), QPOS_TOL["float64"])
+    np.testing.assert_array_less(np.abs(qvel - qvel_ref).max(), QVEL_TOL["float64"])
+  # The same ball without the filter touches the floor in MuJoCo, and the fused backend refuses it.
+  m = mujoco.MjModel.from_xml_string(_xml(ball.format("")).replace("</worldbody>", floor))
+  d = mujoco.MjData(m)
+  mujoco.mj_forward(m, d)
+  assert d.ncon > 0
+  with pytest.raises(NotImplementedError, match="contact.*'ball' and 'floor'|contact.*'floor' and 'ball'"):
+    fused.put_model(m)
