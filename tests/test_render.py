@@ -1,6 +1,8 @@
 """Offscreen rendering: frames of the arm are rendered here (EGL) and are not blank; videos are
 written and read back; frame timing; clear errors."""
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -81,3 +83,35 @@ def test_bad_requests_are_clear_errors(mj_model, tmp_path):
     with pytest.raises(render.RenderError, match="imageio-ffmpeg"):
       render.write_video(tmp_path / "arm.mp4", frames, 10)
     assert not (tmp_path / "arm.mp4").exists()
+
+
+def test_mp4_without_ffmpeg_is_one_clear_error(tmp_path, monkeypatch):
+  # imageio-ffmpeg is a dependency, so hide it: `import imageio_ffmpeg` now raises ImportError,
+  # as on a machine without it, and the real probe and the real writer run.
+  monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)
+  assert not render.have_ffmpeg()
+  out = tmp_path / "arm.mp4"
+  out.write_bytes(b"an earlier video")
+  frames = np.zeros((2, 16, 16, 3), np.uint8)
+  with pytest.raises(render.RenderError, match=r"MP4 needs an ffmpeg plugin .*imageio-ffmpeg.*"
+                                               r"--format gif") as err:
+    render.write_video(out, frames, 10)
+  assert "\n" not in str(err.value)
+  assert out.read_bytes() == b"an earlier video"  # left as it was, no temporary file behind
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["arm.mp4"]
+  # GIF still works without it.
+  assert render.write_video(tmp_path / "arm.gif", frames, 10).stat().st_size > 0
+
+
+def test_mp4_round_trip_with_ffmpeg(tmp_path):
+  if not render.have_ffmpeg():
+    pytest.skip("imageio-ffmpeg is not installed")
+  import imageio.v3 as iio
+  # A bright square moving across a dark frame (no OpenGL needed).
+  frames = np.zeros((6, 48, 64, 3), np.uint8)
+  for i in range(6):
+    frames[i, 16:32, 8 * i:8 * i + 16] = 220
+  path = render.write_video(tmp_path / "arm.mp4", frames, fps=10)
+  back = iio.imread(path, plugin="FFMPEG")
+  assert back.shape == frames.shape
+  assert np.abs(back.astype(int) - frames).mean() < 12  # lossy H.264, but the same pictures
