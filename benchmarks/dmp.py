@@ -9,6 +9,7 @@ stays at one chunk's trajectories (`chunk * 1001 * 10` floats). Compilation is t
 
     python benchmarks/dmp.py                      # full table, writes benchmarks/results/dmp.json
     python benchmarks/dmp.py --batches 1 100 --numpy-max-batch 100
+    python benchmarks/dmp.py --quick --out /tmp/dmp.json   # a smoke run in seconds
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from sea_jax.control.classical import dmp
+from sea_jax.control import dmp
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +48,8 @@ class BenchConfig:
   """Repeat each measurement until this many seconds have passed (at least once)."""
   out: str = "benchmarks/results/dmp.json"
   """Where the JSON results go."""
+  quick: bool = False
+  """A smoke run in seconds: batches 1 and 16 (unless --batches is given), each measured once."""
 
 
 def demo(n: int = 1001, duration: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -118,6 +121,9 @@ def timed(fn, min_time: float) -> float:
 
 
 def main(cfg: BenchConfig) -> dict:
+  if cfg.quick:
+    batches = cfg.batches if cfg.batches != BenchConfig().batches else (1, 16)
+    cfg = dataclasses.replace(cfg, batches=batches, min_time=0.0)
   n_steps = int(round(cfg.duration / cfg.dt)) + 1
   t, q = demo()
   config = dmp.DMPConfig(n_basis=cfg.n_basis)

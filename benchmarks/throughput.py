@@ -60,7 +60,7 @@ class BenchConfig:
   repeats: int = 3
   """Timing windows per measurement; the best is reported."""
   quick: bool = False
-  """Sizes 1, 1024 and 4096 only, windows of 0.3 s, 2 repeats."""
+  """Sizes 1, 1024 and 4096 (unless --num-envs is given), windows of 0.3 s, 2 repeats."""
   experiments: bool = False
   """Also measure each MJX setting and RK4 at coarser steps (at `experiment_envs`)."""
   experiment_envs: int = 4096
@@ -357,8 +357,9 @@ def main(cfg: BenchConfig) -> None:
 
   console = Console(width=120)
   if cfg.quick:
-    cfg = dataclasses.replace(cfg, num_envs=tuple(n for n in cfg.num_envs if n in (1, 1024, 4096))
-                              or (1, 1024, 4096), seconds=min(cfg.seconds, 0.3),
+    # Explicit sizes are kept (`--quick --num-envs 8` runs 8 envs, not the quick set).
+    sizes = cfg.num_envs if cfg.num_envs != BenchConfig().num_envs else (1, 1024, 4096)
+    cfg = dataclasses.replace(cfg, num_envs=sizes, seconds=min(cfg.seconds, 0.3),
                               repeats=min(cfg.repeats, 2))
   arm = model_lib.ArmConfig()
   m = model_lib.make_model(arm)

@@ -1110,7 +1110,7 @@ def cmd_render(argv: Sequence[str]) -> int:
 # `sea-jax bench`.
 # --------------------------------------------------------------------------------------------
 
-BENCHMARK_SCRIPT = pathlib.Path(__file__).resolve().parent.parent / "benchmarks" / "throughput.py"
+BENCHMARK_SCRIPT = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "throughput.py"
 """The throughput benchmark, in the source repository beside the package (not in a wheel)."""
 
 

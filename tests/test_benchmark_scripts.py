@@ -1,0 +1,90 @@
+"""The benchmark scripts themselves, run for real in a subprocess on tiny sizes.
+
+`benchmarks/throughput.py` (also through `sea-jax bench`) and `benchmarks/dmp.py`: their `--help`,
+and a smoke run that must print its table, write its JSON where `--out` says (a temporary
+directory, never `benchmarks/results/`) and report rates above zero.
+"""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+
+
+def _run(*argv: str, timeout: float = 300) -> subprocess.CompletedProcess:
+  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+  res = subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=timeout)
+  assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+  return res
+
+
+@pytest.fixture
+def results_untouched():
+  """The committed results in `benchmarks/results/` are not rewritten by a test run."""
+  before = {p.name: p.stat().st_mtime_ns for p in (BENCH / "results").iterdir()}
+  yield
+  assert {p.name: p.stat().st_mtime_ns for p in (BENCH / "results").iterdir()} == before
+
+
+@pytest.mark.parametrize("script, flags", [
+    ("throughput.py", ("--quick", "--num-envs", "--backends", "--out")),
+    ("dmp.py", ("--quick", "--batches", "--out")),
+])
+def test_help_lists_the_options(script, flags):
+  out = _run(str(BENCH / script), "--help", timeout=120).stdout
+  for flag in flags:
+    assert flag in out, (flag, out)
+
+
+def test_throughput_quick_run(tmp_path, results_untouched):
+  out = tmp_path / "throughput.json"
+  res = _run(str(BENCH / "throughput.py"), "--quick", "--num-envs", "8", "--backends", "native",
+             "fused", "--out", str(out))
+  result = json.loads(out.read_text())
+  # The explicit size is kept under --quick, one row per backend, each with a real rate.
+  assert [(r["backend"], r["num_envs"]) for r in result["rows"]] == [("native", 8), ("fused", 8)]
+  for row in result["rows"]:
+    assert row["physics_steps_per_s"] > 0 and row["env_steps_per_s"] > 0, row
+    assert row["env_steps_per_s"] == pytest.approx(row["physics_steps_per_s"] / 10)
+  assert result["rows"][0]["ratio_vs_native"] == pytest.approx(1.0)
+  assert result["config"]["quick"] and result["config"]["repeats"] == 2
+  # The printed table: a row per backend, with the same rates (M physics steps/s, 3 decimals).
+  for row in result["rows"]:
+    line = next(l for l in res.stdout.splitlines() if f" {row['backend']} " in f" {l} "
+                and "│" in l)
+    cells = [c.strip() for c in line.split("│") if c.strip()]
+    assert cells[:3] == [row["backend"], "8", f"{row['physics_steps_per_s'] / 1e6:.3f}"], line
+    assert float(cells[2]) > 0
+  assert f"wrote {out}" in res.stdout.replace("\n", "")
+
+
+def test_dmp_quick_run(tmp_path, results_untouched):
+  out = tmp_path / "dmp.json"
+  res = _run(str(BENCH / "dmp.py"), "--quick", "--out", str(out))
+  result = json.loads(out.read_text())
+  assert [r["batch"] for r in result["rows"]] == [1, 16]
+  for row in result["rows"]:
+    assert row["jax_rollouts_per_s"] > 0 and row["numpy_rollouts_per_s"] > 0, row
+    # The JAX rollout (float32) is the NumPy loop of the same equations (float64): 1.4e-5 rad
+    # measured.
+    assert row["max_abs_diff_q"] < 1e-4, row
+  assert result["fit_ms"] > 0 and result["n_steps"] == 1001
+  assert f"wrote {out}" in res.stdout
+
+
+def test_sea_jax_bench_runs_the_real_script(tmp_path, results_untouched):
+  from sea_jax.app import cli
+  assert cli.BENCHMARK_SCRIPT == BENCH / "throughput.py"
+  out = tmp_path / "bench.json"
+  res = _run("-m", "sea_jax.app.cli", "bench", "--quick", "--num-envs", "8", "--backends",
+             "native", "--out", str(out))
+  rows = json.loads(out.read_text())["rows"]
+  assert [(r["backend"], r["num_envs"]) for r in rows] == [("native", 8)]
+  assert rows[0]["physics_steps_per_s"] > 0 and "SEA arm throughput" in res.stdout
