@@ -1,10 +1,11 @@
-"""PPO and SAC data-parallel over several devices: two local CPU devices, and two processes.
+"""PPO, SAC and DDPG data-parallel over several devices: two local CPU devices, and two processes.
 
 Each test runs a worker in fresh Python processes, since the device count is fixed when JAX starts
 (`XLA_FLAGS=--xla_force_host_platform_device_count=2`) and `jax.distributed.initialize` runs once
 per process. (The DDPG/TD3 counterparts live in `tests/test_ddpg.py`.)
 """
 
+import os
 import textwrap
 
 import numpy as np
@@ -105,3 +106,72 @@ def test_ppo_two_processes_end_with_identical_params(tmp_path):
 
 def test_sac_two_local_devices(tmp_path):
   workers.run_local(_SAC_WORKER, tmp_path / "unused", devices=2, timeout=400)
+
+
+_ONE_VS_TWO_DEVICES = textwrap.dedent("""
+    import dataclasses, sys
+    import jax
+    import numpy as np
+    sys.path.insert(0, TESTS_DIR)
+    import probe_envs
+    from sea_jax.agents import ddpg, parallel, ppo
+    assert jax.device_count() == 2, jax.devices()
+
+    # Identical data on every device and in every env: a constant observation and reward, no
+    # terminations, a deterministic reset; DDPG acts deterministically (no noise, no warm-up) and
+    # its buffer holds one step of identical transitions, so any minibatch is the same. PPO's
+    # actions are random per device, but with one step per rollout every advantage is the same,
+    # so the normalized advantages are 0 and the sampled actions do not reach the gradient. So a
+    # 2-device run must reproduce the 1-device run: each device's gradient is the 1-device one,
+    # and only their mean is; a sum, a missed normalizer psum or a summed metric differs.
+    env = probe_envs.ConstantReward(episode_length=4)
+    CASES = {
+        "ddpg": (ddpg.make_trainer, ddpg.DDPGConfig(
+            num_envs=8, steps_per_chunk=1, warmup_steps=0, noise_std=0.0,
+            grad_updates_per_step=4, batch_size=16, replay_size=64,
+            actor_hidden_sizes=(16, 16), critic_hidden_sizes=(16, 16))),
+        "ppo": (ppo.make_trainer, ppo.PPOConfig(
+            num_envs=8, action_repeat=1, unroll_length=1, num_minibatches=2,
+            num_updates_per_batch=2, iterations_per_chunk=2, stagger_episodes=False,
+            distribution="normal", policy_hidden_sizes=(16,), value_hidden_sizes=(16,))),
+    }
+
+    def one_chunk(make_trainer, config):
+      trainer = make_trainer(config, env)
+      state = jax.jit(trainer.init)(np.asarray(jax.random.PRNGKey(0)))
+      state, metrics = jax.jit(trainer.chunk)(state)
+      host = lambda tree: [np.asarray(x) for x in jax.tree.leaves(tree)]
+      return (trainer.mesh.devices.size, jax.tree.leaves(state),
+              host(trainer.policy_params(state)), parallel.to_host(metrics))
+
+    for name in CASES:
+      make_trainer, config = CASES[name]
+      one = one_chunk(make_trainer, dataclasses.replace(config, num_devices=1))
+      two = one_chunk(make_trainer, config)
+      assert (one[0], two[0]) == (1, 2), (name, one[0], two[0])
+      # Everything the 2-device run replicates and that is floating: parameters, target
+      # networks, optimizer moments, normalizer statistics. (Not the replay buffers' fill
+      # counters: integers, per device by design.)
+      keep = [x.sharding.is_fully_replicated and np.issubdtype(x.dtype, np.floating)
+              for x in two[1]]
+      state = [[np.asarray(parallel.to_host(x)) for x, k in zip(run[1], keep) if k]
+               for run in (one, two)]
+      assert len(one[1]) == len(two[1]) and len(state[0]) >= 10, (name, len(state[0]))
+      for what, a, b in (("state", *state), ("policy params", one[2], two[2])):
+        for i, (x, y) in enumerate(zip(a, b)):
+          assert x.shape == y.shape, (name, what, i, x.shape, y.shape)
+          np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-7,
+                                     err_msg=f"{name}: {what} leaf {i} of {len(a)}")
+      assert one[3]["train/env_steps" if name == "ddpg" else "train/iterations"] > 0, name
+      assert one[3].keys() == two[3].keys(), name
+      for k in one[3]:
+        np.testing.assert_allclose(two[3][k], one[3][k], rtol=1e-5, atol=1e-7,
+                                   err_msg=f"{name}: metric {k}")
+      print("ok", name, len(state[0]), "replicated float leaves", flush=True)
+""").replace("TESTS_DIR", repr(os.path.dirname(os.path.abspath(__file__))))
+
+
+def test_one_chunk_on_one_and_two_devices_agrees(tmp_path):
+  """DDPG and PPO: one chunk on a 1-device mesh and on a 2-device mesh, with identical data on
+  every device, end with the same parameters, optimizer states, normalizer and metrics."""
+  workers.run_local(_ONE_VS_TWO_DEVICES, tmp_path / "unused", devices=2, timeout=600)
