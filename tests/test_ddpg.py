@@ -266,14 +266,13 @@ def test_train_learns_point_mass(td3):
 def test_learns_sea_reach_in_position_mode():
   env_lib = pytest.importorskip("sea_jax.envs.env")
   # reach in position mode, 1 s episodes: the actor must map the goal in the observation to the
-  # link-angle reference (a = goal / half-width scores about -58; zero references -124).
-  # Actions held for 5 control steps: at 100 Hz a single action barely moves the elastic arm,
-  # and DDPG's critic sees no effect of it.
+  # link-angle reference. Actions held for 5 control steps: at 100 Hz a single action barely
+  # moves the elastic arm, and DDPG's critic sees no effect of it.
   backend = "fused" if "fused" in env_lib.BACKENDS else "mjx"  # same physics, faster on CPU
   env = env_lib.SeaEnv(env_lib.EnvConfig(task="reach", action_mode="position",
                                          episode_length=100, backend=backend))
-  config = ddpg.DDPGConfig(num_timesteps=120_000, num_envs=16, action_repeat=5,
-                           steps_per_chunk=500, warmup_steps=640, replay_size=120_000,
+  config = ddpg.DDPGConfig(num_timesteps=480_000, num_envs=16, action_repeat=5,
+                           steps_per_chunk=500, warmup_steps=640, replay_size=480_000,
                            batch_size=128, grad_updates_per_step=4, discount=0.95, tau=0.01,
                            noise_std=0.2, actor_hidden_sizes=(64, 64),
                            critic_hidden_sizes=(64, 64), actor_learning_rate=1e-3,
@@ -281,13 +280,22 @@ def test_learns_sea_reach_in_position_mode():
   trainer = ddpg.make_trainer(config, env)
   evaluate = jax.jit(trainer.evaluate)
   rng = jax.random.PRNGKey(config.eval_seed)
-  state, metrics, _ = _run_chunks(trainer, 3)
+  state, metrics, _ = _run_chunks(trainer, 12)
   untrained = jax.device_get(evaluate(jax.jit(trainer.init)(jax.random.PRNGKey(0)), rng))
   trained = jax.device_get(evaluate(state, rng))
-  assert metrics[-1]["train/env_steps"] == 120_000
-  assert trained["eval/episode_reward"] > untrained["eval/episode_reward"] + 30.0
-  # Seen: return -120 -> -77, final error 1.75 -> 0.49 rad.
-  assert trained["eval/episode_final_error"] < 0.5 * untrained["eval/episode_final_error"]
+  assert metrics[-1]["train/env_steps"] == 480_000
+  # Fixed policies on these 64 evaluation episodes (return; mean final error):
+  #   zero references (a = 0):                              -120.4; 1.72 rad (the untrained actor)
+  #   copying the goal as the action (a = obs[18:21] = g / half_width, i.e. q_ref = 1.25 g):
+  #                                                          -71.2; 0.59 rad
+  #   the exact reference (a = g / (1.25 half_width)):       -56.3; 0.25 rad
+  # This run, measured with seeds 0 / 1 / 2 after 12 chunks (480k env steps): -60.7 / -66.5 /
+  # -68.1 and 0.24 / 0.31 / 0.37 rad (after 3 chunks seeds 1 and 2 were still at 1.09 and
+  # 0.93 rad). The thresholds beat copying the goal on both: a learner that only learned to copy
+  # its input, or learned nothing, fails.
+  assert untrained["eval/episode_reward"] < -110.0
+  assert trained["eval/episode_reward"] > -70.0, trained
+  assert trained["eval/episode_final_error"] < 0.45, trained
 
 
 # --------------------------------------------------------------------------------- scale
