@@ -133,7 +133,11 @@ _ONE_VS_TWO_DEVICES = textwrap.dedent("""
         "ppo": (ppo.make_trainer, ppo.PPOConfig(
             num_envs=8, action_repeat=1, unroll_length=1, num_minibatches=2,
             num_updates_per_batch=2, iterations_per_chunk=2, stagger_episodes=False,
-            distribution="normal", policy_hidden_sizes=(16,), value_hidden_sizes=(16,))),
+            distribution="normal", policy_hidden_sizes=(16,), value_hidden_sizes=(16,),
+            # The minibatch KL here is about 3e-4, so a KL summed over the 2 devices (6e-4)
+            # crosses the adaptive schedule's desired_kl / 2 = 4e-4 where the mean does not,
+            # and the step sizes part.
+            desired_kl=8e-4)),
     }
 
     def one_chunk(make_trainer, config):
