@@ -123,7 +123,9 @@ _ONE_VS_TWO_DEVICES = textwrap.dedent("""
     # actions are random per device, but with one step per rollout every advantage is the same,
     # so the normalized advantages are 0 and the sampled actions do not reach the gradient. So a
     # 2-device run must reproduce the 1-device run: each device's gradient is the 1-device one,
-    # and only their mean is; a sum, a missed normalizer psum or a summed metric differs.
+    # and only their mean is; a sum, a missed normalizer psum or a summed metric differs. (A
+    # summed gradient barely moves the parameters, Adam's step being scale-invariant up to its
+    # eps, but it doubles Adam's first moment and quadruples the second: the state holds both.)
     env = probe_envs.ConstantReward(episode_length=4)
     CASES = {
         "ddpg": (ddpg.make_trainer, ddpg.DDPGConfig(
