@@ -21,11 +21,12 @@ default (`--backend`): the same MuJoCo dynamics as the `mjx` reference, about 10
 policy that solved (or the last one) is evaluated once more on `mjx` after the run, outside the
 timed part, and both results are in the JSON (`mjx_check`).
 
-Every learner runs the same host loop here, on its module's `make_trainer(config, env)`
-functions: `init`, then the training chunk compiled ahead of time (its compile time is a
-column of the table), then chunks, with TASK_SPEC's evaluation (`sea_jax.envs.evaluation.evaluate`
-on the task's full-length env, compiled once) whenever `--eval-interval` seconds of training
-have passed since the last one. Evaluations count in the time, like everything else. The run
+Every learner runs the library's one host loop, `sea_jax.agents.loop.run_chunks`, on its
+module's `make_trainer(config, env)` functions: `init`, then the training chunk compiled ahead of
+time (its compile time is a column of the table), then chunks, with TASK_SPEC's evaluation
+(`loop.task_spec_evaluation` on the task's full-length env, compiled in a thread while the first
+chunks train) whenever `--eval-interval` seconds of training have passed since the last one
+(the loop's hooks). Evaluations count in the time, like everything else. The run
 stops at the first solving evaluation or at the cap (an evaluation that starts before the cap
 is finished and counted only if it ends before the cap). `ppo_brax` (not in the default set)
 runs Brax's own `ppo.train` loop (`sea_jax.agents.ppo.train_brax`) for comparison; its
@@ -44,7 +45,6 @@ import time
 _T_IMPORT = time.time()  # the worker's clock, when it is one, starts before its imports
 
 import argparse
-import concurrent.futures
 import dataclasses
 import json
 import os
@@ -59,7 +59,6 @@ AGENTS = ("ppo", "sac", "ddpg", "td3")
 OPTIONAL_AGENTS = ("ppo_brax",)
 TASKS = ("seed", "reach")
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
-SOLVE_RATE = 0.9  # TASK_SPEC (sea_jax.envs.evaluation.SOLVE_RATE; not imported here, see main)
 
 # --------------------------------------------------------------------------------------------
 # Agent settings per task. Everything not named here is the module's default.
@@ -173,7 +172,7 @@ def worker(args: argparse.Namespace) -> None:
   curve = Curve(pathlib.Path(args.curve), start, agent=args.agent, task=args.task, cap_s=args.cap)
   import jax
   jax.config.update("jax_compilation_cache_dir", None)  # real compile times
-  import numpy as np
+  from sea_jax.agents import loop, parallel
   from sea_jax.envs import env as env_lib
   from sea_jax.envs import evaluation
   curve.set(imported_s=curve.now(), jax_version=jax.__version__,
@@ -184,11 +183,11 @@ def worker(args: argparse.Namespace) -> None:
   if args.agent == "classical":
     return _classical(curve, task_env)
 
-  def score(result: evaluation.EvalResult) -> dict[str, float]:
-    s = result.summary()
-    return {"success_rate": s["success_rate"], "final_error_median": s["final_error_median"],
-            "final_error_p90": s["final_error_p90"], "final_speed_median": s["final_speed_median"],
-            "return_mean": s["return_mean"]}
+  def score(metrics) -> dict[str, float]:
+    """The curve's point from TASK_SPEC's evaluation metrics (`loop.evaluation_metrics`)."""
+    keys = ("success_rate", "final_error_median", "final_error_p90", "final_speed_median",
+            "return_mean")
+    return {k: float(metrics[f"eval/{k}"]) for k in keys}
 
   config = agent_config(args.agent, args.task, json.loads(args.overrides))
   train_env = env_lib.SeaEnv(env_config(args.agent, args.task, args.backend))
@@ -199,67 +198,56 @@ def worker(args: argparse.Namespace) -> None:
     return _ppo_brax(curve, module, config, train_env, task_env, args.cap)
 
   trainer = module.make_trainer(config, train_env)
-  state = jax.jit(trainer.init)(np.asarray(jax.random.PRNGKey(config.seed)))
-  jax.block_until_ready(state)
-  t0 = time.time()
-  chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
-  compile_chunk = time.time() - t0
-  example_params = trainer.policy_params(state)  # host copies: `state` is donated to the chunk
+  # The one host loop (sea_jax.agents.loop.run_chunks): it compiles the chunk ahead of time (a
+  # column of the table) and the evaluation in a thread while the first chunks train; the hooks
+  # below make its evaluations timed (every --eval-interval s of training) and stop it at the
+  # first solving evaluation or at the cap.
+  evaluate_fn = loop.task_spec_evaluation(task_env, trainer.make_policy,
+                                          evaluation.EVAL_EPISODES, evaluation.EVAL_SEED)
+  clock = {"last_eval_end": None, "stop": False}
 
-  def eval_fn(params):
-    policy = evaluation.obs_policy(trainer.make_policy(params, deterministic=True))
-    return evaluation.evaluate(task_env, policy)
+  def on_phase(phase):
+    if phase == "train" and clock["last_eval_end"] is None:
+      clock["last_eval_end"] = curve.now()
+      curve.set(ready_s=clock["last_eval_end"])
 
-  # The evaluation compiles in a thread while the first chunks train (XLA releases the GIL while
-  # it compiles or runs), so that its compile time overlaps training instead of adding to it.
-  def compile_eval():
-    t0 = time.time()
-    compiled = jax.jit(eval_fn).lower(example_params).compile()
-    return compiled, time.time() - t0
+  def on_chunk(p):
+    if p.session_chunks == 1:
+      curve.set(compile_chunk_s=p.metrics["compile/chunk_s"])
 
-  pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-  eval_future = pool.submit(compile_eval)
-  evaluate = None
-  curve.set(compile_chunk_s=compile_chunk, ready_s=curve.now())
+  def should_evaluate(p):
+    now = curve.now()
+    return now < args.cap and now - clock["last_eval_end"] >= args.eval_interval
 
-  def env_steps(state, metrics):
-    if hasattr(trainer, "env_steps"):
-      return int(trainer.env_steps(state))
-    return int(np.asarray(metrics["train/env_steps"].addressable_data(0)))
+  def on_eval(p):
+    end = curve.now()
+    if "compile_eval_s" not in curve.data:
+      curve.set(compile_eval_s=p.metrics["compile/eval_s"], eval_ready_s=end)
+    if end > args.cap:  # the evaluation ran past the cap: it does not count
+      clock["stop"] = True
+      return
+    clock["last_eval_end"] = end
+    result = score(p.metrics)
+    curve.add(wall_s=end, env_steps=p.env_steps, chunks=p.chunk, eval_s=p.metrics["eval/time_s"],
+              **result)
+    if result["success_rate"] >= evaluation.SOLVE_RATE:
+      clock["stop"] = True
 
-  last_eval_end = curve.now()
-  chunks = 0
-  while True:
-    state, metrics = chunk(state)
-    jax.block_until_ready(metrics)
-    chunks += 1
-    if curve.now() >= args.cap:
-      break
-    if curve.now() - last_eval_end < args.eval_interval:
-      continue
-    steps = env_steps(state, metrics)
-    if evaluate is None:
-      evaluate, compile_eval_s = eval_future.result()
-      curve.set(compile_eval_s=compile_eval_s, eval_ready_s=curve.now())
-    t_eval = curve.now()
-    result = score(evaluate(trainer.policy_params(state)))
-    last_eval_end = curve.now()
-    if last_eval_end > args.cap:  # the evaluation ran past the cap: it does not count
-      break
-    curve.add(wall_s=last_eval_end, env_steps=steps, chunks=chunks,
-              eval_s=last_eval_end - t_eval, **result)
-    if result["success_rate"] >= SOLVE_RATE:
-      break
+  def should_stop(p):
+    return clock["stop"] or curve.now() >= args.cap
+
+  hooks = loop.Hooks(on_chunk=on_chunk, on_eval=on_eval, should_stop=should_stop,
+                     should_evaluate=should_evaluate, on_phase=on_phase)
+  state, _ = loop.run_chunks(trainer, start=time.monotonic(), hooks=hooks,
+                             evaluate_fn=evaluate_fn, eval_at_start=False)
   curve.set(finished_s=curve.now())
-  pool.shutdown(wait=True)
   if args.backend != "mjx":
     # Outside the timed part: the final policy on the reference backend.
     mjx_env = env_lib.SeaEnv(dataclasses.replace(task_env.config, backend="mjx"))
-    params = trainer.policy_params(state)
-    policy = evaluation.obs_policy(trainer.make_policy(params, deterministic=True))
-    curve.set(mjx_check={"backend": "mjx", **score(jax.jit(
-        lambda: evaluation.evaluate(mjx_env, policy))())},
-              mjx_check_of_last=True)
+    mjx_eval = loop.task_spec_evaluation(mjx_env, trainer.make_policy, evaluation.EVAL_EPISODES,
+                                         evaluation.EVAL_SEED)
+    metrics = parallel.to_host(jax.jit(mjx_eval)(trainer.policy_params(state)))
+    curve.set(mjx_check={"backend": "mjx", **score(metrics)}, mjx_check_of_last=True)
 
 
 def _classical(curve: Curve, task_env) -> None:
@@ -289,6 +277,9 @@ def _ppo_brax(curve: Curve, module, config, train_env, task_env, cap: float) -> 
   config = dataclasses.replace(config, num_timesteps=int(os.environ.get(
       "PPO_BRAX_STEPS", 4_000_000)), eval_every=4)
 
+  from sea_jax.envs import evaluation
+  solve_rate = evaluation.SOLVE_RATE
+
   class Stop(Exception):
     pass
 
@@ -302,7 +293,7 @@ def _ppo_brax(curve: Curve, module, config, train_env, task_env, cap: float) -> 
               final_error_p90=metrics["eval/final_error_p90"],
               final_speed_median=metrics["eval/final_speed_median"],
               return_mean=metrics["eval/episode_reward"])
-    if metrics["eval/success_rate"] >= SOLVE_RATE:
+    if metrics["eval/success_rate"] >= solve_rate:
       raise Stop
 
   try:
@@ -329,8 +320,9 @@ def _jsonable(tree: Any) -> Any:
 
 def summarize(run: dict[str, Any]) -> dict[str, Any]:
   """The table row of a run's record."""
+  from sea_jax.envs import evaluation
   points = run.get("curve", [])
-  solved = [p for p in points if p["success_rate"] >= SOLVE_RATE]
+  solved = [p for p in points if p["success_rate"] >= evaluation.SOLVE_RATE]
   best = max(points, key=lambda p: (p["success_rate"], -p["final_error_median"]), default=None)
   at = solved[0] if solved else (points[-1] if points else None)
   return {

@@ -111,7 +111,7 @@ def test_function_level_imports_are_seen(tmp_path):
   assert _imports(src, modules) == {"sea_jax.app.cli", "sea_jax.envs.env"}
 
 
-@pytest.mark.parametrize("package", ["sim", "control", "envs"])
+@pytest.mark.parametrize("package", ["sim", "control", "envs", "agents", "app", "app.cli"])
 def test_importing_a_layer_has_no_side_effects(package):
   # No GL backend, umask or XLA flag is set by importing a layer (they are set when needed).
   import os

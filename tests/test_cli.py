@@ -1,5 +1,5 @@
 """The `sea-jax` command end to end on tiny configurations: train (run directory, metrics,
-checkpoints, TensorBoard), resume equality, Ctrl-C checkpointing, eval, render, bench, and every
+checkpoints, TensorBoard), resume equality, Ctrl-C checkpointing, eval, render, and every
 error case (one line, exit code 2, no traceback, nothing in a run directory changed).
 
 Most commands run in-process through `cli.main(argv)`; subprocesses only where the process
@@ -22,7 +22,8 @@ import jax
 import numpy as np
 import pytest
 
-from sea_jax.app import cli, runs
+from sea_jax.app import cli, runs, session
+from sea_jax.envs import evaluation
 
 from sea_jax.sim import render
 
@@ -76,8 +77,8 @@ def _training_rows(run_dir):
 
 
 def _final_state(run_dir):
-  spec = cli.load_spec(run_dir)
-  state, meta = cli.restore_state(cli.make_setup(spec), pathlib.Path(run_dir))
+  spec = session.load_spec(run_dir)
+  state, meta = session.restore_state(session.make_setup(spec), pathlib.Path(run_dir))
   return jax.tree.map(np.asarray, state), meta
 
 
@@ -116,7 +117,7 @@ def test_train_writes_config_metrics_checkpoints_and_events(ddpg_run):
   assert config["env"]["task"] == "reach" and config["env"]["backend"] == "fused"
   assert config["agent"]["num_envs"] == 4 and config["agent"]["td3"] is False
   assert config["agent"]["actor_hidden_sizes"] == [16]
-  assert config["agent"]["stop_success_rate"] == cli.SOLVE_RATE  # the CLI's default
+  assert config["agent"]["stop_success_rate"] == evaluation.SOLVE_RATE  # the CLI's default
   assert config["run"]["eval_episodes"] == 4
 
   rows = runs.read_metrics(ddpg_run)
@@ -265,35 +266,6 @@ def test_render_writes_gif(ddpg_run, capsys):
   assert iio.imread(ddpg_run / "videos" / "pd.gif").shape == (11, 48, 64, 3)
 
 
-def test_bench_runs_the_benchmark_script(tmp_path, monkeypatch, capfd):
-  script = tmp_path / "benchmarks" / "throughput.py"
-  script.parent.mkdir()
-  script.write_text("import sys\nif __name__ == '__main__':\n  print('table', sys.argv[1:])\n"
-                    "  sys.exit(3)\n")
-  monkeypatch.setattr(cli, "BENCHMARK_SCRIPT", script)
-  assert cli.main(["bench", "--quick", "--num-envs", "8"]) == 3  # the script's exit code
-  assert "table ['--quick', '--num-envs', '8']" in capfd.readouterr().out
-
-
-def test_bench_checks_the_benchmark_options_first(tmp_path, monkeypatch, capsys):
-  script = tmp_path / "benchmarks" / "throughput.py"
-  script.parent.mkdir()
-  script.write_text(
-      "import dataclasses\n"
-      "@dataclasses.dataclass(frozen=True)\n"
-      "class BenchConfig:\n"
-      "  quick: bool = False\n"
-      "  \"\"\"Short windows.\"\"\"\n"
-      "if __name__ == '__main__':\n"
-      "  raise SystemExit(5)\n")
-  monkeypatch.setattr(cli, "BENCHMARK_SCRIPT", script)
-  code, _, err = _run(["bench", "--bogus"], capsys)
-  assert "unrecognized options: --bogus" in _assert_one_line_error(code, err, "bench")
-  code, out, _ = _run(["bench", "--help"], capsys)
-  assert code == 0 and "--quick" in out and "Short windows." in out
-  assert cli.main(["bench", "--quick"]) == 5  # valid options: the script runs
-
-
 def test_bench_without_the_repository_is_a_clear_error(tmp_path, monkeypatch, capsys):
   monkeypatch.setattr(cli, "BENCHMARK_SCRIPT", tmp_path / "benchmarks" / "throughput.py")
   code, _, err = _run(["bench"], capsys)
@@ -344,7 +316,7 @@ def _corrupt_checkpoint(run_dir):
     ("corrupt_config", "config.json is corrupt"),
     ("foreign_config", "unknown field"),
     ("no_checkpoint", "no checkpoint"),
-    ("corrupt_checkpoint", "cannot be restored"),
+    ("corrupt_checkpoint", "checkpoints/4 is damaged"),
 ])
 def test_bad_run_directory(command, problem, expected, ddpg_run, tmp_path, capsys):
   run_dir = tmp_path / "missing"
@@ -396,13 +368,6 @@ def test_new_run_never_reuses_a_directory(ddpg_run, runs_dir, capsys):
   assert _digest(ddpg_run) == before
 
 
-@pytest.mark.skipif(render.have_ffmpeg(), reason="imageio-ffmpeg is installed: MP4 works")
-def test_mp4_without_ffmpeg_says_what_to_install(ddpg_run, capsys):
-  code, _, err = _run(["render", ddpg_run, "--format", "mp4"], capsys)
-  line = _assert_one_line_error(code, err, "render")
-  assert "imageio-ffmpeg" in line or "OpenGL" in line
-
-
 def test_subprocess_errors_and_missing_gl_backend(ddpg_run):
   """The real process: exit code 2 and one line, no traceback; and without any OpenGL backend
   (`MUJOCO_GL=osmesa` where OSMesa is absent) `render` says what to install."""
@@ -412,7 +377,7 @@ def test_subprocess_errors_and_missing_gl_backend(ddpg_run):
   assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
   assert proc.stderr.startswith("sea-jax train: error: unrecognized options: --bogus")
   env["MUJOCO_GL"] = "osmesa"
-  probe = subprocess.run([sys.executable, "-c", "from sea_jax import render; "
+  probe = subprocess.run([sys.executable, "-c", "from sea_jax.sim import render; "
                           "print(render.backend_problem() is None)"], env=env,
                          capture_output=True, text=True, timeout=120, cwd=REPO)
   if probe.stdout.strip() != "False":

@@ -2,13 +2,16 @@
 
 Every agent module (`ppo`, `sac`, `ddpg`) builds a `Trainer` with `make_trainer(config, env)`:
 pure functions over one `TrainState` pytree that holds everything a run carries, so that a run
-checkpoints and resumes exactly. `run_chunks` is the one host loop over a trainer (the agents'
-`train` functions call it; the `sea-jax` CLI and `benchmarks/time_to_solve.py` run their own,
-with checkpoints and timed evaluations, over the same functions).
+checkpoints and resumes exactly. `run_chunks` is the one host loop over a trainer: the agents'
+`train` functions call it as it is, the `sea-jax` training session (`sea_jax.app.session`) adds
+checkpoints, its metrics log and Ctrl-C through its `Hooks`, and `benchmarks/time_to_solve.py`
+its timed evaluations.
 
 Public API:
   `Trainer`: the contract.
-  `run_chunks(trainer, rng, progress_fn, start) -> (state, metrics)`.
+  `run_chunks(trainer, rng, progress_fn, start, *, hooks, state, first_chunk, evaluate_fn,
+    eval_at_start) -> (state, metrics)`; `Hooks`, `Progress`.
+  `wait_ready(tree)`: wait for a compiled call so that Ctrl-C is handled while it runs.
   `evaluation_metrics(result)`: TASK_SPEC's evaluation as scalar metrics.
   `task_spec_evaluation(eval_env, make_policy, num_episodes, seed)`: `evaluate_params` from it.
   `episode_metrics(num_episodes, sums)`: a chunk's per-episode training metrics over devices.
@@ -18,7 +21,7 @@ Public API:
 from __future__ import annotations
 
 import dataclasses
-import math
+import threading
 import time
 from typing import Any, Callable, Mapping, NamedTuple, Optional
 
@@ -74,7 +77,8 @@ def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
 
   `eval/success_rate` is the solve criterion's quantity; `eval/episode_success` and
   `eval/episode_final_error` repeat the mean success and final error under the names of
-  Brax's evaluator, which every `Trainer.evaluate` reports.
+  Brax's evaluator, which every `Trainer.evaluate` reports. `eval/episodes` is the number of
+  episodes (TASK_SPEC: 256).
   """
   success = result.success.astype(jnp.float32)
   return {
@@ -82,11 +86,14 @@ def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
       "eval/episode_success": jnp.mean(success),
       "eval/final_error_median": jnp.median(result.final_error),
       "eval/final_error_p90": jnp.percentile(result.final_error, 90),
+      "eval/final_error_max": jnp.max(result.final_error),
       "eval/episode_final_error": jnp.mean(result.final_error),
       "eval/final_speed_median": jnp.median(result.final_speed),
       "eval/episode_reward": jnp.mean(result.episode_return),
+      "eval/return_mean": jnp.mean(result.episode_return),
       "eval/peak_torque_max": jnp.max(result.peak_torque),
       "eval/blowups": jnp.sum(result.blowups),
+      "eval/episodes": jnp.asarray(result.success.shape[0], jnp.float32),
   }
 
 
@@ -125,74 +132,246 @@ def full_length_env(env: Env) -> Env:
   return env
 
 
-def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
-               progress_fn: Optional[ProgressFn] = None, start: Optional[float] = None
-               ) -> tuple[Any, dict[str, float]]:
-  """Runs a trainer, Brax's way: init, the untrained policy's evaluation, chunks, evaluations.
+class Progress(NamedTuple):
+  """Where a run stands, as `run_chunks` passes it to its hooks (host values only).
 
-  Not pure: compiles (ahead of time, timed), runs chunks, evaluates and calls `progress_fn`
-  between chunks. Evaluates at step 0 (when `config.eval_every > 0`), after every `eval_every`
-  chunks and after the last; stops after the evaluation that first reaches
-  `config.stop_success_rate` (on `eval/episode_success`).
+  Attributes:
+    chunk: chunks done in the run, those before `run_chunks`'s `first_chunk` included.
+    session_chunks: chunks done by this `run_chunks` call.
+    env_steps: single-env control steps so far (`Trainer.env_steps`).
+    metrics: the metrics of the last report, as floats: `train/...` of the last chunk (with
+      `train/sps`, `train/chunk_s`), `eval/...` when it was evaluated (with `eval/time_s`),
+      `walltime`, `compile/chunk_s` and, once compiled, `compile/eval_s`.
+    evaluated: whether `metrics` holds an evaluation made for this report.
+    success: the latest evaluation's `eval/episode_success`, from any chunk; None before one.
+    walltime: seconds since `start`.
+  """
+
+  chunk: int
+  session_chunks: int
+  env_steps: int
+  metrics: Mapping[str, float]
+  evaluated: bool
+  success: Optional[float]
+  walltime: float
+
+
+class Hooks(NamedTuple):
+  """What a caller of `run_chunks` adds to the loop; every hook is optional and runs on the host.
+
+  Attributes:
+    on_chunk: `on_chunk(progress)` after every chunk, after its evaluation if it had one (the
+      CLI writes its `metrics.jsonl` row here).
+    on_eval: `on_eval(progress)` after every evaluation, the untrained policy's included.
+    should_stop: `should_stop(progress) -> bool` before every chunk (also the first): True ends
+      the loop, which then saves.
+    should_evaluate: `should_evaluate(progress) -> bool` after every chunk, replacing the default
+      schedule (after every `config.eval_every` chunks and after the chunk that reaches
+      `config.num_timesteps`).
+    should_save: `should_save(progress) -> bool` after every chunk (after `on_chunk`): True
+      calls `save`. Default: never, except at the end.
+    save: `save(state, progress)`: write a checkpoint. Called when `should_save` asks and once
+      more when the loop ends (finished, solved or stopped), never twice for one chunk, and not
+      when an exception (a second Ctrl-C) leaves the loop.
+    on_phase: `on_phase(phase)` when the loop starts one of "compile", "train", "evaluate",
+      "save" (for a progress display).
+  """
+
+  on_chunk: Optional[Callable[[Progress], None]] = None
+  on_eval: Optional[Callable[[Progress], None]] = None
+  should_stop: Optional[Callable[[Progress], bool]] = None
+  should_evaluate: Optional[Callable[[Progress], bool]] = None
+  should_save: Optional[Callable[[Progress], bool]] = None
+  save: Optional[Callable[[Any, Progress], None]] = None
+  on_phase: Optional[Callable[[str], None]] = None
+
+
+POLL_S = 0.02
+"""Longest sleep of the host while it waits for a compiled call or a compilation (see
+`wait_ready`): the latency of a Ctrl-C during a chunk."""
+
+
+def wait_ready(tree: Any) -> Any:
+  """Waits until every array of `tree` is computed, in sleeps of at most `POLL_S`, and returns it.
+
+  `jax.block_until_ready` waits inside C++, where Python runs no signal handler until the whole
+  compiled call has finished; waiting in short sleeps instead lets a Ctrl-C raise
+  `KeyboardInterrupt` here within `POLL_S` (the computation itself cannot be cancelled: the
+  process that gives up on it should exit).
+  """
+  pause = 1e-4
+  for leaf in jax.tree.leaves(tree):
+    if isinstance(leaf, jax.Array):
+      while not leaf.is_ready():
+        time.sleep(pause)
+        pause = min(2 * pause, POLL_S)
+  return tree
+
+
+class _Background:
+  """`fn()` in a daemon thread (XLA compiles without the GIL); `result()` waits for it in short
+  sleeps, so that a Ctrl-C is handled while it waits, and re-raises its exception. A daemon
+  thread does not hold up the exit of a process that gives up on it."""
+
+  def __init__(self, fn: Callable[[], Any]):
+    self._done = threading.Event()
+    self._value: Any = None
+    self._error: Optional[BaseException] = None
+
+    def target():
+      try:
+        self._value = fn()
+      except BaseException as e:  # re-raised by result()
+        self._error = e
+      finally:
+        self._done.set()
+
+    threading.Thread(target=target, daemon=True, name="sea_jax-compile").start()
+
+  def result(self) -> Any:
+    while not self._done.wait(POLL_S):
+      pass
+    if self._error is not None:
+      raise self._error
+    return self._value
+
+
+def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
+               progress_fn: Optional[ProgressFn] = None, start: Optional[float] = None, *,
+               hooks: Optional[Hooks] = None, state: Any = None, first_chunk: int = 0,
+               evaluate_fn: Optional[Callable[[Any], Mapping[str, jax.Array]]] = None,
+               eval_at_start: Optional[bool] = None) -> tuple[Any, dict[str, float]]:
+  """The one host loop over a trainer: init, chunks, evaluations, and the caller's hooks.
+
+  Not pure: compiles (ahead of time, timed), runs chunks, evaluates, calls `progress_fn` and
+  the hooks between chunks. By default (the agents' `train`) it evaluates at step 0 (when
+  `config.eval_every > 0`), after every `eval_every` chunks and after the chunk that reaches
+  `config.num_timesteps`, and stops there or after the evaluation that first reaches
+  `config.stop_success_rate` (on `eval/episode_success`). The `sea-jax` training session adds
+  checkpoints, its metrics log and Ctrl-C through `hooks`; `benchmarks/time_to_solve.py` its
+  timed evaluations.
+
+  The chunk is compiled first; the evaluation compiles in a background thread while the first
+  chunks run (waited for when first needed). Every wait of the host (compilations, chunks,
+  evaluations) is in short sleeps (`wait_ready`), so a `KeyboardInterrupt` from a signal handler
+  leaves the loop within `POLL_S` even while a compiled chunk runs.
 
   Args:
     trainer: any agent's `Trainer`.
     rng: `[2]` key of the run; default `jax.random.PRNGKey(config.seed)`. The same key gives
-      bitwise the same run on the same devices.
-    progress_fn: `progress_fn(env_steps, metrics)` at step 0 and after every chunk, metrics as
-      floats: `train/...` (with `train/sps`, env steps per second of the chunk), `eval/...`
-      after evaluations (with `eval/time_s`), `walltime` (s since `start`), `compile/chunk_s`
-      and `compile/eval_s`.
+      bitwise the same run on the same devices. Unused when `state` is given.
+    progress_fn: `progress_fn(env_steps, metrics)` at step 0 (with the untrained policy's
+      evaluation) and after every chunk; the metrics are `Progress.metrics`.
     start: `time.monotonic()` at the start of the run (default: now).
+    hooks: the caller's additions (`Hooks`).
+    state: a `TrainState` to continue from (e.g. restored from a checkpoint, with the strong
+      dtypes of `parallel.strip_weak_types`); default `trainer.init(rng)`. It counts as saved.
+    first_chunk: chunks already done in `state`.
+    evaluate_fn: `evaluate_fn(params) -> metrics` (jittable) in place of
+      `trainer.evaluate_params`, e.g. `task_spec_evaluation` with other episodes.
+    eval_at_start: evaluate before the first chunk; default: when `state` is None and
+      `config.eval_every > 0`.
 
   Returns:
     The final `TrainState` and the last metrics.
   """
   start = time.monotonic() if start is None else start
+  hooks = Hooks() if hooks is None else hooks
   config = trainer.config
-  rng = np.asarray(jax.random.PRNGKey(config.seed) if rng is None else rng)  # same everywhere
+  phase = hooks.on_phase or (lambda name: None)
+  if eval_at_start is None:
+    eval_at_start = state is None and bool(config.eval_every)
   parallel.connect_processes()
-  state = jax.jit(trainer.init)(rng)
+  if state is None:
+    rng = np.asarray(jax.random.PRNGKey(config.seed) if rng is None else rng)  # same everywhere
+    state = jax.jit(trainer.init)(rng)
+  phase("compile")
   t0 = time.monotonic()
-  chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
+  chunk = _Background(
+      lambda: jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()).result()
   compiled = {"compile/chunk_s": time.monotonic() - t0}
-  t0 = time.monotonic()
-  evaluate = jax.jit(trainer.evaluate_params).lower(trainer.policy_params(state)).compile()
-  compiled["compile/eval_s"] = time.monotonic() - t0
+  example_params = trainer.policy_params(state)  # host copies: `state` is donated to the chunk
+
+  def compile_eval():
+    t0 = time.monotonic()
+    fn = jax.jit(evaluate_fn or trainer.evaluate_params).lower(example_params).compile()
+    return fn, time.monotonic() - t0
+
+  eval_compile = _Background(compile_eval)
+  evaluate = None
 
   def host(tree):
-    return {k: float(v) for k, v in parallel.to_host(tree).items()}
+    return {k: float(v) for k, v in parallel.to_host(wait_ready(tree)).items()}
 
   def add_evaluation(metrics):
+    nonlocal evaluate
+    phase("evaluate")
+    if evaluate is None:
+      evaluate, compiled["compile/eval_s"] = eval_compile.result()
     t0 = time.monotonic()
     metrics.update(host(evaluate(trainer.policy_params(state))))
     metrics["eval/time_s"] = time.monotonic() - t0
+    metrics.update(compiled)
 
-  def report(metrics):
+  success = None
+  chunk_count, session_chunks, saved = first_chunk, 0, first_chunk
+  env_steps = int(trainer.env_steps(state))
+
+  def progress(metrics, evaluated):
     metrics["walltime"] = time.monotonic() - start
-    if progress_fn is not None:
-      progress_fn(int(metrics["train/env_steps"]), metrics)
+    return Progress(chunk=chunk_count, session_chunks=session_chunks, env_steps=env_steps,
+                    metrics=metrics, evaluated=evaluated, success=success,
+                    walltime=metrics["walltime"])
 
-  def solved(metrics):
-    success = metrics.get("eval/episode_success")
+  def report(p):
+    if p.evaluated and hooks.on_eval is not None:
+      hooks.on_eval(p)
+    if progress_fn is not None:
+      progress_fn(p.env_steps, p.metrics)
+
+  def solved():
     return (config.stop_success_rate is not None and success is not None
             and success >= config.stop_success_rate)
 
-  metrics: dict[str, float] = {"train/env_steps": 0.0, **compiled}
-  if config.eval_every:  # the untrained policy, as Brax's trainers report at step 0
+  metrics: dict[str, float] = {"train/env_steps": float(env_steps), **compiled}
+  if eval_at_start:  # the untrained policy, as Brax's trainers report at step 0
     add_evaluation(metrics)
-    report(metrics)
-  num_chunks = max(1, math.ceil(config.num_timesteps / config.env_steps_per_chunk))
-  for i in range(num_chunks):
-    if solved(metrics):
+    success = metrics.get("eval/episode_success")
+    report(progress(metrics, True))
+  p = progress(metrics, eval_at_start)
+  while env_steps < config.num_timesteps and not solved():
+    if hooks.should_stop is not None and hooks.should_stop(p):
       break
+    phase("train")
     t0 = time.monotonic()
     state, chunk_metrics = chunk(state)
     metrics = host(chunk_metrics)
-    metrics["train/sps"] = config.env_steps_per_chunk / (time.monotonic() - t0)
-    metrics["train/env_steps"] = float(trainer.env_steps(state))
+    chunk_s = time.monotonic() - t0
+    chunk_count += 1
+    session_chunks += 1
+    prev_steps, env_steps = env_steps, int(trainer.env_steps(state))
+    metrics["train/env_steps"] = float(env_steps)
+    metrics["train/chunk_s"] = chunk_s
+    metrics["train/sps"] = (env_steps - prev_steps) / max(chunk_s, 1e-9)
     metrics.update(compiled)
-    if i == num_chunks - 1 or (config.eval_every and (i + 1) % config.eval_every == 0):
+    p = progress(metrics, False)
+    if hooks.should_evaluate is not None:
+      due = hooks.should_evaluate(p)
+    else:
+      due = env_steps >= config.num_timesteps or bool(
+          config.eval_every and chunk_count % config.eval_every == 0)
+    if due:
       add_evaluation(metrics)
-    report(metrics)
+      success = metrics.get("eval/episode_success")
+      p = progress(metrics, True)
+    report(p)
+    if hooks.on_chunk is not None:
+      hooks.on_chunk(p)
+    if hooks.save is not None and hooks.should_save is not None and hooks.should_save(p):
+      phase("save")
+      hooks.save(state, p)
+      saved = chunk_count
+  if hooks.save is not None and saved != chunk_count:
+    phase("save")
+    hooks.save(state, p)
   return state, metrics

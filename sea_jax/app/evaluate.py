@@ -1,0 +1,227 @@
+"""`sea-jax eval` and `sea-jax render` as library functions: a run's policy beside the classical
+controller on TASK_SPEC's evaluation episodes, its plots and videos.
+
+Not pure: these restore checkpoints, compile, and (`write_evaluation`, `render_run`) write
+files. Errors are `runs.RunError` / `session.ConfigError` / `render.RenderError` with one-line
+messages.
+
+Public API:
+  `load_policy(run_dir, checkpoint, fallback, notify) -> LoadedPolicy`.
+  `evaluate_run(run_dir, checkpoint, episodes, episode, fallback, notify) -> Evaluation`.
+  `write_evaluation(evaluation, out)`: summary.json, learning_curve.png, episode.png.
+  `record_run(run_dir, policy, checkpoint, episode, fallback, notify) -> Recording`.
+  `render_run(recording, out, width, height, fps) -> frames written`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from sea_jax.app import runs
+from sea_jax.app import session
+
+
+@dataclasses.dataclass
+class LoadedPolicy:
+  """A run's learned policy at one checkpoint.
+
+  Attributes:
+    spec: the run's config.
+    setup: its envs and trainer.
+    params: the policy's parameters (host arrays).
+    meta: the checkpoint's meta (`chunk`, `env_steps`, ...).
+  """
+
+  spec: session.RunSpec
+  setup: session.Setup
+  params: Any
+  meta: dict[str, Any]
+
+
+def load_policy(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
+                fallback: bool = False, notify: Callable[[str], None] = print) -> LoadedPolicy:
+  """The learned policy of a run at a verified checkpoint (`session.restore_state`).
+
+  Raises:
+    RunError: a missing or corrupt run directory, config or checkpoint.
+    ConfigError: the run's config is refused by the env or trainer.
+  """
+  run_dir = runs.check_run_dir(run_dir)
+  spec = session.load_spec(run_dir)
+  setup = session.make_setup(spec)
+  state, meta = session.restore_state(setup, run_dir, checkpoint, fallback, notify)
+  params = setup.policy_params(state)
+  del state
+  return LoadedPolicy(spec=spec, setup=setup, params=params, meta=meta)
+
+
+@dataclasses.dataclass
+class Evaluation:
+  """`evaluate_run`'s result.
+
+  Attributes:
+    run_dir: the run.
+    summary: what `summary.json` holds: run, algo, task, checkpoint, env_steps, episodes,
+      eval_seed, solve_rate, and `learned` / `classical` (`EvalResult.summary()`, the learned one
+      with `solved`: TASK_SPEC's >= 90% of 256 episodes).
+    records: one recorded episode per controller (`evaluation.record_episode`, numpy), by label.
+    episode: which evaluation episode `records` holds.
+  """
+
+  run_dir: pathlib.Path
+  summary: dict[str, Any]
+  records: dict[str, dict[str, np.ndarray]]
+  episode: int
+
+
+def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
+                 episodes: int = 256, episode: int = 0, fallback: bool = False,
+                 notify: Callable[[str], None] = print) -> Evaluation:
+  """TASK_SPEC's evaluation of a run's learned policy and of the classical controller (Tomei's
+  PD with gravity compensation) on the same `episodes` episodes from the fixed evaluation seed,
+  and one recorded episode of each.
+
+  Raises:
+    RunError, ConfigError: see `load_policy`.
+  """
+  import jax
+  from sea_jax.envs import baselines
+  from sea_jax.envs import evaluation
+
+  loaded = load_policy(run_dir, checkpoint, fallback, notify)
+  setup, spec = loaded.setup, loaded.spec
+  classical_env = session.classical_env(spec.env)
+  classical_fn = evaluation.state_policy(baselines.make_classical_policy(classical_env))
+  learned = jax.jit(lambda p: evaluation.evaluate(
+      setup.eval_env, setup.policy_fn(p), num_episodes=episodes))(loaded.params)
+  classical = jax.jit(lambda: evaluation.evaluate(
+      classical_env, classical_fn, num_episodes=episodes))()
+  rec_learned = jax.jit(lambda p: evaluation.record_episode(
+      setup.eval_env, setup.policy_fn(p), episode=episode))(loaded.params)
+  rec_classical = jax.jit(lambda: evaluation.record_episode(
+      classical_env, classical_fn, episode=episode))()
+  summary = {
+      "run": str(run_dir), "algo": spec.algo, "task": spec.task,
+      "checkpoint": loaded.meta["chunk"], "env_steps": loaded.meta["env_steps"],
+      "episodes": episodes, "eval_seed": evaluation.EVAL_SEED,
+      "solve_rate": evaluation.SOLVE_RATE,
+      "learned": learned.summary(), "classical": classical.summary(),
+  }
+  summary["learned"]["solved"] = bool(summary["learned"]["success_rate"] >= evaluation.SOLVE_RATE
+                                      and episodes >= evaluation.EVAL_EPISODES)
+  to_np = lambda r: {k: np.asarray(v) for k, v in r.items()}
+  records = {f"learned ({spec.algo})": to_np(rec_learned),
+             "classical (PD + gravity compensation)": to_np(rec_classical)}
+  return Evaluation(run_dir=pathlib.Path(run_dir), summary=summary, records=records,
+                    episode=episode)
+
+
+def write_evaluation(result: Evaluation, out: os.PathLike | str) -> list[pathlib.Path]:
+  """Writes `summary.json`, `learning_curve.png` and `episode.png` into `out` (each atomically:
+  a failed write leaves an earlier file as it was).
+
+  Returns:
+    The files written.
+
+  Raises:
+    RunError: `out` cannot be created or written (naming the file and the reason).
+  """
+  from sea_jax.app import plots
+
+  out = pathlib.Path(out)
+  s = result.summary
+  files = [out / "learning_curve.png", out / "episode.png", out / "summary.json"]
+  current = out
+  try:
+    out.mkdir(parents=True, exist_ok=True)
+    title = f"{result.run_dir.name}: {s['algo']} on {s['task']}, checkpoint {s['checkpoint']}"
+    current = files[0]
+    plots.learning_curve(runs.read_metrics(result.run_dir), files[0], title)
+    current = files[1]
+    plots.episode(result.records, files[1],
+                  f"{result.run_dir.name}: evaluation episode {result.episode} of {s['task']}")
+    current = files[2]
+    runs.write_json(files[2], s)
+  except OSError as e:
+    raise runs.RunError(f"cannot write {current}: {runs.os_reason(e)}") from None
+  return files
+
+
+@dataclasses.dataclass
+class Recording:
+  """One evaluation episode of a run, for `render_run`.
+
+  Attributes:
+    env: the env it ran in (its `mj_model` and `dt`).
+    record: `evaluation.record_episode`'s arrays (numpy): `qpos [T, nq]`, `goal [3]`, ...
+    label: what drove it (`checkpoint N` or `classical controller`).
+    task: the run's task.
+    episode: which evaluation episode.
+  """
+
+  env: Any
+  record: dict[str, np.ndarray]
+  label: str
+  task: str
+  episode: int
+
+
+def record_run(run_dir: os.PathLike | str, policy: str = "learned",
+               checkpoint: Optional[int] = None, episode: int = 0, fallback: bool = False,
+               notify: Callable[[str], None] = print) -> Recording:
+  """One evaluation episode (TASK_SPEC's evaluation seed) of the run's learned policy or of
+  the classical controller.
+
+  Raises:
+    RunError, ConfigError: see `load_policy`.
+  """
+  import jax
+  from sea_jax.envs import baselines
+  from sea_jax.envs import evaluation
+
+  if policy == "learned":
+    loaded = load_policy(run_dir, checkpoint, fallback, notify)
+    env, setup = loaded.setup.eval_env, loaded.setup
+    record = jax.jit(lambda p: evaluation.record_episode(env, setup.policy_fn(p),
+                                                         episode=episode))(loaded.params)
+    label, task = f"checkpoint {loaded.meta['chunk']}", loaded.spec.task
+  else:
+    spec = session.load_spec(runs.check_run_dir(run_dir))
+    env = session.classical_env(spec.env)
+    fn = evaluation.state_policy(baselines.make_classical_policy(env))
+    record = jax.jit(lambda: evaluation.record_episode(env, fn, episode=episode))()
+    label, task = "classical controller", spec.task
+  return Recording(env=env, record={k: np.asarray(v) for k, v in record.items()}, label=label,
+                   task=task, episode=episode)
+
+
+def render_run(recording: Recording, out: os.PathLike | str, width: int = 480, height: int = 360,
+               fps: int = 25) -> int:
+  """Renders a recorded episode in real time at `fps` into the video `out` (GIF or MP4 by its
+  suffix), written atomically.
+
+  Returns:
+    The number of frames.
+
+  Raises:
+    RenderError: no OpenGL backend, or no ffmpeg for MP4.
+    RunError: `out` cannot be written.
+  """
+  from sea_jax.sim import render
+
+  out = pathlib.Path(out)
+  qpos = recording.record["qpos"]
+  idx = render.frame_indices(qpos.shape[0], recording.env.dt, fps)
+  frames = render.render_frames(recording.env.mj_model, qpos[idx], width, height,
+                                goal=recording.record["goal"])
+  try:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    render.write_video(out, frames, fps)
+  except OSError as e:
+    raise runs.RunError(f"cannot write {out}: {runs.os_reason(e)}") from None
+  return len(idx)

@@ -1,0 +1,642 @@
+"""The training session of `sea-jax train`, and what every command builds from a run directory.
+
+A session is one process's part of a run: a new run (a fresh run directory with its config and
+checkpoint 0) or a resumed one (its latest intact checkpoint). It drives the one host loop,
+`sea_jax.agents.loop.run_chunks`, with hooks that write a `metrics.jsonl` row per chunk,
+TensorBoard scalars, checkpoints (`sea_jax.app.runs.Checkpoints`) and a progress display, and
+that stop on Ctrl-C or `max_chunks`.
+
+Not pure: everything here compiles, trains or writes files. Functions raise `runs.RunError`
+(a run directory, config or checkpoint problem) or `ConfigError` (a config the trainer or env
+refuses), each with a one-line message; the CLI prints it and exits with code 2.
+
+Public API:
+  `RunSpec`, `load_spec(run_dir)`, `spec_options(...)`: a run's resolved config.
+  `make_env(config)`: the one place an env is built from its config.
+  `Setup`, `make_setup(spec)`: envs and trainer of a run; `initial_state(setup)`.
+  `restore_state(setup, run_dir, chunk, fallback, notify)`: a checkpoint's `TrainState`.
+  `eval_schedule(spec)`: episodes and seed of the evaluations during training.
+  `TrainSession(...).run() -> exit code`.
+  `setup_compilation_cache()`: XLA's persistent compilation cache for the commands.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import pathlib
+import signal
+import sys
+import threading
+import time
+from typing import Any, Callable, Optional, Sequence
+
+from sea_jax.agents import loop
+from sea_jax.agents import registry
+from sea_jax.envs import env as env_lib
+from sea_jax.envs import evaluation
+from sea_jax.app import runs
+
+PROG = "sea-jax"
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+"""Exit code of a session stopped by Ctrl-C (128 + SIGINT, the shell's convention); a session
+stopped by `max_chunks` did what it was asked and exits with 0."""
+RUN_OPTIONS = {"checkpoint_every": None, "keep_checkpoints": 2, "eval_episodes": None,
+               "tensorboard": False}
+"""The run options stored in `config.json` (`run`), with their defaults."""
+
+
+class ConfigError(Exception):
+  """A config that the env or the trainer refuses; the message is one line."""
+
+
+# --------------------------------------------------------------------------------------------
+# A run's config.
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+  """A run's resolved configuration (what `config.json` holds).
+
+  Attributes:
+    algo: the algorithm's name in `registry.ALGOS`.
+    env: the env's config (its `task` is the run's task).
+    agent: the algorithm's config dataclass.
+    options: the run options (`RUN_OPTIONS`).
+  """
+
+  algo: str
+  env: env_lib.EnvConfig
+  agent: Any
+  options: dict[str, Any]
+
+  @property
+  def task(self) -> str:
+    return self.env.task
+
+  def to_json(self, command: Sequence[str] = ()) -> dict[str, Any]:
+    return {"format": runs.FORMAT, "algo": self.algo, "task": self.task,
+            "env": runs.to_jsonable(self.env), "agent": runs.to_jsonable(self.agent),
+            "run": runs.to_jsonable(self.options),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "command": [PROG, *command]}
+
+
+def algo_module(algo: str) -> tuple[Any, type]:
+  """`(module, config class)` of an algorithm.
+
+  Raises:
+    ConfigError: unknown, or not part of this installation.
+  """
+  spec = registry.ALGOS.get(algo)
+  if spec is None:
+    raise ConfigError(f"--algo: got {algo!r}, choose from {', '.join(registry.ALGOS)}")
+  try:
+    return spec.load()
+  except ModuleNotFoundError as e:
+    if e.name and spec.module.startswith(e.name):
+      raise ConfigError(f"--algo {algo}: {spec.module} is not part of this installation") from None
+    raise
+
+
+def load_spec(run_dir: os.PathLike | str) -> RunSpec:
+  """The `RunSpec` of a run directory, checked against itself: the top-level `algo` and `task`
+  must agree with the agent and env configs (a hand-edited `config.json` is refused by name).
+
+  Raises:
+    RunError: missing or corrupt run directory or config.
+  """
+  data = runs.read_config(run_dir)
+  where = f"{pathlib.Path(run_dir) / runs.CONFIG_FILE}"
+  algo = data["algo"]
+  if algo not in registry.ALGOS:
+    raise runs.RunError(f"{where}: unknown algorithm {algo!r} (known: "
+                        f"{', '.join(registry.ALGOS)})")
+  try:
+    _, config_cls = algo_module(algo)
+  except ConfigError as e:
+    raise runs.RunError(f"{where}: {e}") from None
+  env = runs.from_jsonable(env_lib.EnvConfig, data["env"], f"{where}: env")
+  agent = runs.from_jsonable(config_cls, data["agent"], f"{where}: agent")
+  for name, value in registry.ALGOS[algo].fixed:
+    if getattr(agent, name) != value:
+      others = [a for a, s in registry.ALGOS.items() if s.module == registry.ALGOS[algo].module
+                and dict(s.fixed).get(name) == getattr(agent, name)]
+      raise runs.RunError(
+          f"{where}: \"algo\": {algo!r} contradicts \"agent\".{name} = "
+          f"{runs.json_text(getattr(agent, name))}" + (f" (a {others[0]} run)" if others else ""))
+  if data["task"] != env.task:
+    raise runs.RunError(f"{where}: \"task\": {data['task']!r} contradicts \"env\".task = "
+                        f"{env.task!r}")
+  if not isinstance(data["run"], dict):
+    raise runs.RunError(f"{where}: run: expected an object")
+  unknown = sorted(set(data["run"]) - set(RUN_OPTIONS))
+  if unknown:
+    raise runs.RunError(f"{where}: run: unknown option {unknown[0]!r}")
+  return RunSpec(algo=algo, env=env, agent=agent, options={**RUN_OPTIONS, **data["run"]})
+
+
+def eval_schedule(spec: RunSpec) -> tuple[int, int]:
+  """Episodes and seed of the evaluations during training: the agent config's `eval_episodes`
+  and `eval_seed` (TASK_SPEC's 256 episodes from its fixed seed by default), or the run option
+  `eval_episodes` (`--eval-episodes`) where it is set."""
+  agent = spec.agent
+  # MERGE: the next three lines are the fallback for a DDPGConfig without `eval_episodes`
+  # (whose `eval_seed` is not TASK_SPEC's); with the shared base config they become
+  # `episodes, seed = agent.eval_episodes, agent.eval_seed`.
+  if not hasattr(agent, "eval_episodes"):
+    episodes, seed = evaluation.EVAL_EPISODES, evaluation.EVAL_SEED
+  else:
+    episodes, seed = agent.eval_episodes, agent.eval_seed
+  return int(spec.options.get("eval_episodes") or episodes), int(seed)
+
+
+# --------------------------------------------------------------------------------------------
+# Envs, trainer, states.
+# --------------------------------------------------------------------------------------------
+
+
+def make_env(config: env_lib.EnvConfig) -> env_lib.SeaEnv:
+  """The env of `config`: the one place where the app builds an env (a task registry can take
+  over here).
+
+  Raises:
+    ConfigError: the env refuses the config.
+  """
+  try:
+    return env_lib.SeaEnv(config)
+  except ValueError as e:
+    raise ConfigError(f"--env: {e}") from None
+
+
+def classical_env(config: env_lib.EnvConfig) -> env_lib.SeaEnv:
+  """The env on which the classical controller runs: the run's task and arm at the task's full
+  length, in position mode (the classical PD is the position mode's internal controller)."""
+  return make_env(dataclasses.replace(config, episode_length=None, action_mode="position"))
+
+
+@dataclasses.dataclass
+class Setup:
+  """What a command builds from a `RunSpec`.
+
+  Attributes:
+    spec: the run's config.
+    train_env: the env of training.
+    eval_env: the task's full-length env (TASK_SPEC's evaluation, `loop.full_length_env`).
+    trainer: the agent's `loop.Trainer`.
+  """
+
+  spec: RunSpec
+  train_env: env_lib.SeaEnv
+  eval_env: env_lib.SeaEnv
+  trainer: loop.Trainer
+
+  def policy_params(self, state: Any) -> Any:
+    return self.trainer.policy_params(state)
+
+  def policy_fn(self, params: Any) -> evaluation.PolicyFn:
+    """The deterministic learned policy as an `evaluation.PolicyFn`."""
+    return evaluation.obs_policy(self.trainer.make_policy(params, deterministic=True))
+
+
+def make_setup(spec: RunSpec) -> Setup:
+  """Builds the envs and the trainer of a run (before any file is written: the trainer
+  validates the config against the env and the devices).
+
+  Raises:
+    ConfigError: the env or the trainer refuses the config (e.g. sizes that do not divide).
+  """
+  module, _ = algo_module(spec.algo)
+  train_env = make_env(spec.env)
+  try:
+    trainer = module.make_trainer(spec.agent, train_env)
+  except ValueError as e:
+    raise ConfigError(f"--{spec.algo}: {e}") from None
+  return Setup(spec=spec, train_env=train_env, eval_env=loop.full_length_env(train_env),
+               trainer=trainer)
+
+
+def initial_state(setup: Setup) -> Any:
+  """`trainer.init` from the agent's seed with strong dtypes throughout (a restored checkpoint
+  has none, and the compiled chunk must be one program for both)."""
+  import jax
+  import numpy as np
+  from sea_jax.agents import parallel
+
+  rng = np.asarray(jax.random.PRNGKey(setup.spec.agent.seed))
+  return jax.jit(lambda r: parallel.strip_weak_types(setup.trainer.init(r)))(rng)
+
+
+def restore_state(setup: Setup, run_dir: os.PathLike | str, chunk: Optional[int] = None,
+                  fallback: bool = False, notify: Callable[[str], None] = print
+                  ) -> tuple[Any, dict[str, Any]]:
+  """The run's `TrainState` from a verified checkpoint, and the checkpoint's meta.
+
+  Args:
+    setup: the run's `Setup` (its initial state is the restore target).
+    run_dir: the run directory.
+    chunk: the checkpoint; default the latest.
+    fallback: where the latest is damaged, use the newest intact one (saying so in `notify`).
+    notify: where notes go (the checkpoint used in place of a damaged one).
+
+  Raises:
+    RunError: no checkpoint, a damaged one (naming the newest intact one, to pass as `--checkpoint
+      N` or with `--fallback`), or one that does not belong to this run's config.
+  """
+  ckpts = runs.Checkpoints(run_dir, read_only=True)  # changes nothing on disk
+  try:
+    state, meta, _ = ckpts.restore_verified(initial_state(setup), chunk, fallback, notify)
+    return state, meta
+  finally:
+    ckpts.close()
+
+
+def setup_compilation_cache() -> None:
+  """XLA's persistent compilation cache in `~/.cache/sea_jax/xla` or `$SEA_JAX_CACHE_DIR`
+  (`off` disables it), so `eval`, `render` and `--resume` do not compile again; left alone where
+  the calling program set one."""
+  import jax
+
+  if jax.config.jax_compilation_cache_dir:
+    return
+  cache = os.environ.get("SEA_JAX_CACHE_DIR")
+  if cache is None:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    cache = os.path.join(base, "sea_jax", "xla")
+  if cache.strip().lower() in ("", "0", "off", "none", "false"):
+    return
+  try:
+    os.makedirs(cache, exist_ok=True)
+  except OSError:
+    return
+  jax.config.update("jax_compilation_cache_dir", cache)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+# --------------------------------------------------------------------------------------------
+# The session.
+# --------------------------------------------------------------------------------------------
+
+
+class Interrupt:
+  """SIGINT while training: the first Ctrl-C asks to stop after the running chunk (with a
+  checkpoint); the second raises `KeyboardInterrupt` at once, which the host loop sees within
+  `loop.POLL_S` even inside a running chunk (it waits for compiled calls in short sleeps)."""
+
+  def __init__(self, say: Callable[[str], None]):
+    self.requested = False
+    self._say = say
+    self._previous = None
+
+  def __enter__(self) -> "Interrupt":
+    if threading.current_thread() is threading.main_thread():
+      self._previous = signal.signal(signal.SIGINT, self._handle)
+    return self
+
+  def _handle(self, signum, frame):
+    if self.requested:
+      raise KeyboardInterrupt
+    self.requested = True
+    self._say("Ctrl-C: stopping after this chunk and writing a checkpoint (Ctrl-C again to "
+              "abort at once, keeping the last checkpoint)")
+
+  def __exit__(self, *exc) -> None:
+    if self._previous is not None:
+      signal.signal(signal.SIGINT, self._previous)
+
+
+def _fix_for(reason: str, run_dir: pathlib.Path) -> str:
+  if "space" in reason or "quota" in reason:
+    return "free disk space"
+  if "permission" in reason or "read-only" in reason or "not permitted" in reason:
+    return f"make {run_dir} writable"
+  return "check the file system"
+
+
+class TrainSession:
+  """One `sea-jax train` session: a new run or a resumed one.
+
+  Args:
+    spec: the run's config.
+    command: the command line (stored in a new run's `config.json`).
+    resume_dir: the run to continue; None: a new run in `runs_dir`.
+    runs_dir: where a new run gets its directory.
+    name: the new run directory's name (default `<time>-<algo>-<task>`).
+    max_chunks: stop after this many chunks (with a checkpoint).
+    checkpoint: resume from this checkpoint instead of the latest.
+    fallback: resume from the newest intact checkpoint where the latest is damaged.
+    console: a `rich.console.Console` (default: a new one on stdout).
+  """
+
+  def __init__(self, spec: RunSpec, command: Sequence[str], resume_dir: Optional[pathlib.Path],
+               runs_dir: os.PathLike | str = "runs", name: Optional[str] = None,
+               max_chunks: Optional[int] = None, checkpoint: Optional[int] = None,
+               fallback: bool = False, console: Any = None):
+    from rich.console import Console
+    self.spec = spec
+    self.command = list(command)
+    self.resume_dir = resume_dir
+    self.runs_dir = runs_dir
+    self.name = name
+    self.max_chunks = max_chunks
+    self.checkpoint = checkpoint
+    self.fallback = fallback
+    self.console = console or Console(highlight=False, soft_wrap=True)
+    self.aborted = False
+    """True after a second Ctrl-C: computations may still run; the process should exit."""
+
+  def _err(self, text: str) -> None:
+    print(f"{PROG} train: {text}", file=sys.stderr, flush=True)
+
+  def run(self) -> int:
+    """Trains until the run is complete, solved, stopped by Ctrl-C or `max_chunks`.
+
+    Returns:
+      The exit code: `EXIT_OK` (finished, solved, or `max_chunks`), `EXIT_INTERRUPTED` (Ctrl-C).
+
+    Raises:
+      RunError: a run-directory problem, e.g. a damaged checkpoint, or a file that cannot be
+        written (disk full, permissions): the message names the run, the file and what to do;
+        the last checkpoint and `metrics.jsonl` stay valid.
+      ConfigError: the env or trainer refuses the config.
+    """
+    spec = self.spec
+    setup = make_setup(spec)  # before any file is written
+    t_start = time.monotonic()
+    state = initial_state(setup)
+    keep = spec.options["keep_checkpoints"]
+    if self.resume_dir is not None:
+      run_dir = self.resume_dir
+      runs.check_writable(run_dir)
+      ckpts = runs.Checkpoints(run_dir, keep=keep)
+      try:
+        for note in ckpts.clean_leftovers():
+          self.console.print(note)
+        state, meta, chunk = ckpts.restore_verified(state, self.checkpoint, self.fallback,
+                                                    self.console.print)
+        for note in ckpts.set_aside_after(chunk):
+          self.console.print(note)
+      except BaseException:
+        ckpts.close()
+        raise
+      steps = meta["env_steps"]
+      walltime0 = float(meta.get("walltime_s") or 0.0)
+      last_success = meta.get("success_rate")
+      if self._complete(steps, last_success):
+        ckpts.close()
+        self.console.print(
+            f"{run_dir}: the run is complete ({steps:,} env steps"
+            + (f", success {100 * last_success:.1f}%" if last_success is not None else "")
+            + f"); nothing to do. To train on, pass a larger --{spec.algo}.num-timesteps.")
+        return EXIT_OK
+      runs.truncate_metrics(run_dir, chunk)
+      self.console.print(f"resuming [bold]{run_dir}[/bold] at chunk {chunk} ({steps:,} env "
+                         "steps)")
+    else:
+      run_dir = runs.new_run_dir(self.runs_dir, spec.algo, spec.task, self.name)
+      try:
+        runs.write_json(run_dir / runs.CONFIG_FILE, spec.to_json(["train", *self.command]))
+        ckpts = runs.Checkpoints(run_dir, keep=keep, create=True)
+        # Chunk 0, the initial state: a run directory always holds a checkpoint to resume from.
+        ckpts.save(0, state, {"chunk": 0, "env_steps": 0, "walltime_s": 0.0,
+                              "success_rate": None, "reason": "start"})
+      except (OSError, runs.RunError) as e:
+        runs.remove_new_run_dir(run_dir)  # it holds nothing of value yet
+        reason = e.reason if isinstance(e, runs.WriteError) else runs.os_reason(e)
+        raise runs.RunError(f"cannot start the run {run_dir}: {reason}; "
+                            f"{_fix_for(reason, run_dir)} and run the command again") from None
+      chunk, steps, walltime0, last_success = 0, 0, 0.0, None
+      self.console.print(f"run directory [bold]{run_dir}[/bold] ({spec.algo} on {spec.task}, "
+                         f"{spec.agent.num_timesteps:,} env steps at most)")
+    return self._train(setup, state, run_dir, ckpts, chunk, steps, walltime0, last_success,
+                       t_start)
+
+  def _complete(self, steps: int, success: Optional[float]) -> bool:
+    agent = self.spec.agent
+    stop = agent.stop_success_rate
+    return steps >= agent.num_timesteps or (
+        stop is not None and success is not None and success >= stop)
+
+  def _train(self, setup: Setup, state: Any, run_dir: pathlib.Path, ckpts: runs.Checkpoints,
+             chunk: int, steps: int, walltime0: float, last_success: Optional[float],
+             t_start: float) -> int:
+    spec = self.spec
+    ckpt_every = spec.options.get("checkpoint_every")
+    episodes, seed = eval_schedule(spec)
+    evaluate_fn = loop.task_spec_evaluation(setup.eval_env, setup.trainer.make_policy, episodes,
+                                            seed)
+    reporter = Reporter(self.console, spec.agent.num_timesteps, steps)
+    writer = None
+    saved = {"chunk": chunk, "metrics_size": runs.metrics_size(run_dir)}
+    track = {"steps": steps, "success": last_success}
+    status = {"value": "finished"}
+    max_chunks = self.max_chunks
+
+    def on_chunk(p: loop.Progress) -> None:
+      m = p.metrics
+      row = {"chunk": p.chunk, "env_steps": p.env_steps}
+      row.update({k: v for k, v in m.items() if k.startswith("train/")
+                  and k not in ("train/env_steps", "train/sps", "train/chunk_s")})
+      row["train/env_steps"] = float(p.env_steps)
+      if p.evaluated:
+        row.update({k: v for k, v in m.items() if k.startswith("eval/") and k != "eval/time_s"})
+        row["eval/solved"] = float(m["eval/success_rate"] >= evaluation.SOLVE_RATE
+                                   and m["eval/episodes"] >= evaluation.EVAL_EPISODES)
+        row["time/eval_s"] = m["eval/time_s"]
+      row["time/chunk_s"] = m["train/chunk_s"]
+      row["time/sps"] = m["train/sps"]
+      row["time/walltime_s"] = walltime0 + p.walltime
+      if p.session_chunks == 1:
+        row["time/compile_s"] = m["compile/chunk_s"]
+      runs.append_metrics(run_dir, row)
+      if writer is not None:
+        for k, v in row.items():
+          if k not in ("chunk", "env_steps") and v is not None and math.isfinite(v):
+            writer.add_scalar(k, v, global_step=p.env_steps)
+        writer.flush()
+      reporter.update(row)
+      track["steps"] = p.env_steps
+      if p.success is not None:
+        track["success"] = p.success
+
+    def should_stop(p: loop.Progress) -> bool:
+      if interrupt.requested:
+        status["value"] = "interrupted"
+        return True
+      if max_chunks is not None and p.session_chunks >= max_chunks:
+        status["value"] = "paused"
+        return True
+      return False
+
+    def should_save(p: loop.Progress) -> bool:
+      return p.evaluated if ckpt_every is None else p.chunk % ckpt_every == 0
+
+    def save(state: Any, p: loop.Progress) -> None:
+      meta = {"chunk": p.chunk, "env_steps": p.env_steps,
+              "walltime_s": walltime0 + time.monotonic() - t_start, "success_rate": p.success,
+              "reason": "periodic" if should_save(p) else status["value"],
+              "algo": spec.algo, "task": spec.task}
+      ckpts.save(p.chunk, state, meta)
+      saved["chunk"], saved["metrics_size"] = p.chunk, runs.metrics_size(run_dir)
+
+    hooks = loop.Hooks(on_chunk=on_chunk, should_stop=should_stop, should_save=should_save,
+                       save=save, on_phase=reporter.phase)
+    try:
+      writer = self._tensorboard(run_dir, steps)
+      with Interrupt(lambda text: self.console.print(f"[yellow]{text}[/yellow]")) as interrupt:
+        reporter.start()
+        loop.run_chunks(setup.trainer, progress_fn=None, start=t_start,
+                                      hooks=hooks, state=state, first_chunk=chunk,
+                                      evaluate_fn=evaluate_fn, eval_at_start=False)
+    except KeyboardInterrupt:  # a second Ctrl-C: no checkpoint of the running chunk
+      reporter.close()
+      self.aborted = True
+      self._err(f"aborted; the last checkpoint is {runs.CHECKPOINT_DIR}/{saved['chunk']} of "
+                f"{run_dir} (continue with: {PROG} train --resume {run_dir})")
+      return EXIT_INTERRUPTED
+    except Exception as e:  # disk full, permissions, the learner's own runtime errors
+      reporter.close()
+      # Back to the state of the last checkpoint: rows after it would be dropped by a resume.
+      runs.truncate_metrics_file(run_dir, saved["metrics_size"])
+      intact = (f"checkpoint {saved['chunk']} and {runs.METRICS_FILE} are intact")
+      if isinstance(e, (OSError, runs.WriteError)):
+        if isinstance(e, runs.WriteError):
+          what, reason = e.file, e.reason
+        else:
+          what, reason = runs.relative(run_dir, e.filename), runs.os_reason(e)
+        raise runs.RunError(
+            f"run {run_dir}: cannot write {what}: {reason}; {intact}: "
+            f"{_fix_for(reason, run_dir)}, then continue with {PROG} train --resume {run_dir}"
+        ) from None
+      if isinstance(e, (runs.RunError, ConfigError)):
+        raise
+      raise runs.RunError(
+          f"run {run_dir}: training failed: {type(e).__name__}: "
+          f"{runs.one_line(str(e), 200)}; {intact} (continue with {PROG} train --resume "
+          f"{run_dir}; --debug shows the traceback)") from e
+    finally:
+      reporter.close()
+      if writer is not None:
+        try:
+          writer.close()
+        except Exception:
+          pass
+      ckpts.close()
+
+    chunk, steps, last_success = saved["chunk"], track["steps"], track["success"]
+    elapsed = walltime0 + time.monotonic() - t_start
+    where = f"{run_dir / runs.CHECKPOINT_DIR / str(chunk)}"
+    if status["value"] == "interrupted":
+      self._err(f"interrupted: checkpoint {where} written (chunk {chunk}, {steps:,} env "
+                f"steps); continue with: {PROG} train --resume {run_dir}")
+      return EXIT_INTERRUPTED
+    if status["value"] == "paused":
+      self.console.print(f"stopped after {max_chunks} chunks (--max-chunks): checkpoint {where}; "
+                         f"continue with: {PROG} train --resume {run_dir}")
+      return EXIT_OK
+    solved = last_success is not None and last_success >= evaluation.SOLVE_RATE
+    result = (f"success {100 * last_success:.1f}%" + (" (solved)" if solved else "")
+              if last_success is not None else "not evaluated")
+    self.console.print(f"done: {steps:,} env steps in {_duration(elapsed)}, {result}; "
+                       f"checkpoint {where}")
+    self.console.print(f"next: {PROG} eval {run_dir}   |   {PROG} render {run_dir}")
+    return EXIT_OK
+
+  def _tensorboard(self, run_dir: pathlib.Path, steps: int):
+    if not self.spec.options.get("tensorboard"):
+      return None
+    from tensorboardX import SummaryWriter
+    # purge_step: TensorBoard drops events of an earlier session logged after this step.
+    return SummaryWriter(logdir=str(run_dir), purge_step=steps if steps else None)
+
+
+def _duration(seconds: float) -> str:
+  seconds = int(round(seconds))
+  h, rem = divmod(seconds, 3600)
+  m, s = divmod(rem, 60)
+  return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+
+
+class Reporter:
+  """Progress while training: a live rich progress bar on a terminal, otherwise plain lines."""
+
+  PHASES = {"compile": "compiling", "train": "training", "evaluate": "evaluating",
+            "save": "saving"}
+
+  def __init__(self, console, total: int, start: int):
+    self.console = console
+    self.total = total
+    self.start_steps = start
+    self.live = console.is_terminal
+    self.progress = None
+    self.task = None
+    self.success: Optional[float] = None
+    self.ret: Optional[float] = None
+    self._last_line = 0.0
+    self._sps: Optional[float] = None
+    self._compiled = False
+
+  def start(self) -> None:
+    if not self.live:
+      return
+    from rich import progress as rp
+    self.progress = rp.Progress(
+        rp.SpinnerColumn(), rp.TextColumn("{task.fields[phase]:<10}"), rp.BarColumn(),
+        rp.TextColumn("{task.fields[steps]} steps"), rp.TextColumn("{task.fields[sps]} steps/s"),
+        rp.TextColumn("return {task.fields[ret]}"), rp.TextColumn("success {task.fields[succ]}"),
+        rp.TextColumn("ETA {task.fields[eta]}"), console=self.console, transient=False)
+    self.progress.start()
+    self.task = self.progress.add_task(
+        "train", total=self.total, completed=self.start_steps, phase="starting",
+        steps=_count(self.start_steps, self.total), sps="-", ret="-", succ="-", eta="-")
+
+  def phase(self, name: str) -> None:
+    if self.progress is not None:
+      self.progress.update(self.task, phase=self.PHASES.get(name, name))
+
+  def update(self, row: dict[str, Any]) -> None:
+    from sea_jax.app import plots
+    if "time/compile_s" in row and not self._compiled:
+      self._compiled = True
+      self.console.print(f"compiled the training chunk in {row['time/compile_s']:.1f} s")
+    steps = row["env_steps"]
+    sps = row.get("time/sps")
+    self._sps = sps if self._sps is None else 0.7 * self._sps + 0.3 * sps
+    if row.get("eval/success_rate") is not None:
+      self.success = row["eval/success_rate"]
+    ret = plots.training_return(row)
+    if ret is not None:
+      self.ret = ret  # else no episode ended in this chunk: keep showing the last return
+    fields = dict(steps=_count(steps, self.total), sps=f"{self._sps:,.0f}",
+                  ret="-" if self.ret is None else f"{self.ret:.1f}",
+                  succ="-" if self.success is None else f"{100 * self.success:.0f}%",
+                  eta=_duration(max(self.total - steps, 0) / max(self._sps, 1e-9)))
+    if self.progress is not None:
+      self.progress.update(self.task, completed=min(steps, self.total), **fields)
+      return
+    now = time.monotonic()
+    if "eval/success_rate" in row or now - self._last_line >= 5.0 or steps >= self.total:
+      self._last_line = now
+      self.console.print(f"chunk {row['chunk']} | {fields['steps']} steps | {fields['sps']} "
+                         f"steps/s | return {fields['ret']} | success {fields['succ']} | "
+                         f"ETA {fields['eta']}")
+
+  def close(self) -> None:
+    if self.progress is not None:
+      self.progress.stop()
+      self.progress = None
+
+
+def _count(steps: int, total: int) -> str:
+  return f"{_si(steps)}/{_si(total)}"
+
+
+def _si(n: float) -> str:
+  for unit, scale in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
+    if abs(n) >= scale:
+      return f"{n / scale:.2f}{unit}"
+  return f"{n:.0f}"
