@@ -404,7 +404,7 @@ def test_checkpoint_round_trip_keeps_every_leaf_and_refuses_another_structure(tm
                {"chunk": chunk, "env_steps": 10 * chunk})
   assert ckpts.steps() == [2, 3] and ckpts.latest() == 3  # the newest `keep`
   restored, meta = ckpts.restore(state)
-  assert meta == {"chunk": 3, "env_steps": 30}
+  assert meta == {"chunk": 3, "env_steps": 30, "checksums": runs.CHECKSUM_FILE}
   np.testing.assert_array_equal(restored["params"]["w"], state["params"]["w"] + 3)
   assert restored["act"].shape == (4, 0) and restored["steps"] == 10
   np.testing.assert_array_equal(restored["rng"], state["rng"])

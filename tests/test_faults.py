@@ -361,7 +361,8 @@ def test_a_config_the_trainer_refuses_is_one_line(run_dir, capsys, monkeypatch):
 def _env():
   env = dict(os.environ)
   env["SEA_JAX_CACHE_DIR"] = jax.config.jax_compilation_cache_dir or "off"
-  env.pop("SEA_JAX_DEBUG", None)
+  for name in ("SEA_JAX_DEBUG", "TF_CPP_MIN_LOG_LEVEL"):  # as in a fresh shell (jax sets the
+    env.pop(name, None)  # latter in this process)
   return env
 
 
@@ -389,6 +390,7 @@ def test_second_ctrl_c_aborts_within_a_second_inside_a_chunk(tmp_path):
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     latency = time.monotonic() - t0
+    print(f"second Ctrl-C to exit: {latency:.3f} s (chunks of {chunk_s:.1f} s)")
   finally:
     if proc.poll() is None:
       proc.kill()
