@@ -111,7 +111,7 @@ def test_function_level_imports_are_seen(tmp_path):
   assert _imports(src, modules) == {"sea_jax.app.cli", "sea_jax.envs.env"}
 
 
-@pytest.mark.parametrize("package", ["sim", "control", "envs", "agents", "app", "app.cli"])
+@pytest.mark.parametrize("package", ["sim", "control", "envs", "agents", "app"])
 def test_importing_a_layer_has_no_side_effects(package):
   # No GL backend, umask or XLA flag is set by importing a layer (they are set when needed).
   import os
@@ -125,3 +125,19 @@ def test_importing_a_layer_has_no_side_effects(package):
   out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                        check=True).stdout.strip().splitlines()[-1]
   assert out == "[]", f"importing sea_jax.{package} changed the environment: {out}"
+
+
+def test_importing_the_cli_loads_nothing_heavy_and_sets_nothing():
+  # `sea_jax.app.cli.main` sets TF_CPP_MIN_LOG_LEVEL before JAX loads; importing the module must
+  # neither load JAX or MuJoCo nor set it (a fresh shell: the variable unset).
+  import os
+  import subprocess
+  import sys
+  code = ("import os, sys; before = dict(os.environ); import sea_jax.app.cli; "
+          "changed = sorted(k for k in set(os.environ) | set(before) "
+          "if os.environ.get(k) != before.get(k)); "
+          "print(changed, [m for m in ('jax', 'mujoco') if m in sys.modules])")
+  env = {k: v for k, v in os.environ.items() if k not in ("TF_CPP_MIN_LOG_LEVEL", "MUJOCO_GL")}
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       check=True).stdout.strip().splitlines()[-1]
+  assert out == "[] []", f"importing sea_jax.app.cli: {out}"

@@ -230,6 +230,26 @@ class _FailingFile:
     self._f.close()
 
 
+def _fail_metrics_appends(monkeypatch, error):
+  """Appends to metrics.jsonl write half a line, then raise `error`."""
+  real_open = open
+
+  def failing_open(path, mode="r", *args, **kwargs):
+    f = real_open(path, mode, *args, **kwargs)
+    return _FailingFile(f, error) if str(path).endswith(runs.METRICS_FILE) and "a" in mode else f
+
+  monkeypatch.setattr(runs, "open", failing_open, raising=False)
+
+
+def test_append_metrics_undoes_a_failed_write(tmp_path, monkeypatch):
+  runs.append_metrics(tmp_path, {"chunk": 1, "x": 0.5})
+  before = (tmp_path / runs.METRICS_FILE).read_bytes()
+  _fail_metrics_appends(monkeypatch, OSError(errno.ENOSPC, "No space left on device"))
+  with pytest.raises(runs.WriteError, match="cannot write metrics.jsonl: no space left on device"):
+    runs.append_metrics(tmp_path, {"chunk": 2, "x": 1.0})
+  assert (tmp_path / runs.METRICS_FILE).read_bytes() == before  # no torn line
+
+
 @pytest.mark.parametrize("error, expected", [
     (OSError(errno.ENOSPC, "No space left on device"), "no space left on device; checkpoint 3 "
      "and metrics.jsonl are intact: free disk space"),
@@ -238,13 +258,7 @@ class _FailingFile:
 ])
 def test_a_failed_metrics_write_leaves_the_log_valid(error, expected, run_dir, capsys,
                                                      monkeypatch):
-  real_open = open
-
-  def failing_open(path, mode="r", *args, **kwargs):
-    f = real_open(path, mode, *args, **kwargs)
-    return _FailingFile(f, error) if str(path).endswith(runs.METRICS_FILE) and "a" in mode else f
-
-  monkeypatch.setattr(runs, "open", failing_open, raising=False)
+  _fail_metrics_appends(monkeypatch, error)
   before = _digest(run_dir)
   code, _, err = _run(["train", "--resume", run_dir, "--max-chunks", 1], capsys)
   line = _one_line(code, err, "train")

@@ -7,7 +7,9 @@ continue it exactly:
 |-------------------------|-------------------------------------------------------------------|
 | `config.json`           | the resolved config (algorithm, task, env, agent and run options) |
 | `metrics.jsonl`         | one JSON object per compiled chunk: `train/`, `eval/`, `time/...`  |
-| `checkpoints/<chunk>/`  | orbax: the whole `TrainState` pytree (`state`) and a JSON `meta`  |
+| `checkpoints/<chunk>/`  | orbax: the whole `TrainState` pytree (`state`) and a JSON `meta`, |
+|                         | and `sea_jax_checksums.json` (size, SHA-256 of each file)         |
+| `checkpoints.aside/`    | checkpoints that a resume from an older one moved out of the way  |
 | `events.out.tfevents.*` | TensorBoard event files (with `--tensorboard`)                    |
 | `eval/`, `videos/`      | written by `sea-jax eval` and `sea-jax render`                    |
 
@@ -17,10 +19,14 @@ counters; restoring it and running the same compiled chunks reproduces an uninte
 bitwise on CPU. (Brax's checkpoints restore parameters only, google/brax#655.)
 
 Files are written so that a failure never leaves a half-written file in place: JSON through a
-temporary file and `os.replace`, checkpoints by orbax (a checkpoint directory only counts once
-orbax has committed it, and the older ones are removed only after the new one is complete).
-Every function here raises `RunError` with a one-line message for a missing, foreign or
-corrupt run directory, config or checkpoint.
+temporary file and `os.replace`, a `metrics.jsonl` line that cannot be written is taken back,
+checkpoints by orbax plus their checksums (a checkpoint counts once both are written; what a
+failed save wrote is removed; the older ones are removed only after the new one is intact).
+Restores verify the checksums first (`Checkpoints.restore_verified`): a damaged latest
+checkpoint is reported with the newest intact one, which is used only when asked
+(`fallback`, or its chunk). Every function here raises `RunError` with a one-line message for a
+missing, foreign or corrupt run directory, config or checkpoint, and `WriteError` (naming the
+file relative to the run directory, and the reason) for a write that failed.
 """
 
 from __future__ import annotations
