@@ -31,7 +31,12 @@ Actions (`[3]` in [-1, 1]; NaN becomes 0, values outside are clipped, both count
   robot controllers take position commands. The internal controller uses the nominal (not the
   randomized) model, as a real one would.
 
-Episode: TASK_SPEC's `seed` and `reach` tasks. The env never ends an episode at the time limit
+Episode: TASK_SPEC's `seed`, `reach` and `reach-payload` tasks. `reach-payload` is `reach` (the same
+start and goal for the same key) on an arm that differs from the nominal model per episode, drawn
+from the episode's key at reset (`PAYLOAD_MASS`, `PAYLOAD_STIFFNESS`) and kept in
+`state.info['sys']` (a `SeaSystem`), so that auto-reset draws fresh parameters and the evaluation
+episodes get theirs from the evaluation seed; the internal controller keeps the nominal model and
+the parameters are not observed (only their effect, through the spring torques). The env never ends an episode at the time limit
 itself (Brax's `EpisodeWrapper` does, marking it as truncation); it ends one when the physics state
 stops being finite or a speed exceeds `max_speed` (a numerical blow-up, which MJX would turn into
 NaN and native MuJoCo would silently reset): the previous, finite state is kept, the step's reward
@@ -56,7 +61,7 @@ from sea_jax.control import classical
 
 from sea_jax.sim import dynamics, model as model_lib
 
-TASKS = ("seed", "reach")
+TASKS = ("seed", "reach", "reach-payload")
 ACTION_MODES = ("torque", "position")
 REWARDS = ("shaped", "paper")
 BACKENDS = ("mjx", "fused")
@@ -68,7 +73,12 @@ SEED_GOAL = np.zeros(3)
 # Position mode: a in [-1, 1]^3 maps to q_ref = POSITION_RANGE * a, 25% wider than B, so that goals
 # at B's edges (the base yaw at +-pi) need |a| = 0.8, not a saturated squashing function.
 POSITION_RANGE = 1.25 * REACH_HALF_WIDTH
-TASK_EPISODE_LENGTH = {"seed": 700, "reach": 500}
+TASK_EPISODE_LENGTH = {"seed": 700, "reach": 500, "reach-payload": 500}
+# reach-payload (TASK_SPEC v2): per episode, the upper link's mass (and inertia) times a factor
+# uniform in PAYLOAD_MASS (1-3 kg on TASK_SPEC's 1 kg link), each joint's K times a factor
+# uniform in PAYLOAD_STIFFNESS (independently per joint).
+PAYLOAD_MASS = (1.0, 3.0)
+PAYLOAD_STIFFNESS = (0.6, 1.0)
 # TASK_SPEC's success test at the last control step.
 SUCCESS_ANGLE = 0.05  # rad, max_i |wrap(q_i - g_i)|
 SUCCESS_SPEED = 0.25  # rad/s, max_i |q_i'|
@@ -118,7 +128,8 @@ class EnvConfig:
   """Static settings of the SEA env, validated on construction."""
 
   task: str = "reach"
-  """`seed` (TASK_SPEC's fixed task of the paper) or `reach` (random starts and goals)."""
+  """`seed` (TASK_SPEC's fixed task of the paper), `reach` (random starts and goals) or
+  `reach-payload` (`reach` with an unknown upper-link mass and spring stiffness per episode)."""
   action_mode: str = "position"
   """`position` (link-angle references to an internal PD with gravity compensation) or `torque`."""
   reward: str = "shaped"
@@ -282,19 +293,44 @@ class SeaEnv(Env):
     box = lambda k: jax.random.uniform(k, (3,), minval=-self._half_width, maxval=self._half_width)
     return box(k0), box(k1)
 
+  def sample_system(self, rng: jax.Array) -> SeaSystem:
+    """The physical parameters of one `reach-payload` episode (TASK_SPEC v2), from `env.sys`.
+
+    Upper link: mass and diagonal inertia times `m ~ U(PAYLOAD_MASS)` (1-3 kg on TASK_SPEC's
+    1 kg link); springs: `K_i` times `k_i ~ U(PAYLOAD_STIFFNESS)`, independently per joint.
+    """
+    k_mass, k_stiff = jax.random.split(rng)
+    m = jax.random.uniform(k_mass, (), minval=PAYLOAD_MASS[0], maxval=PAYLOAD_MASS[1])
+    k = jax.random.uniform(k_stiff, (3,), minval=PAYLOAD_STIFFNESS[0], maxval=PAYLOAD_STIFFNESS[1])
+    sys = self.sys
+    return sys.replace(stiffness=sys.stiffness * k, link_mass=sys.link_mass.at[2].multiply(m),
+                       link_inertia=sys.link_inertia.at[2].multiply(m))
+
   def reset(self, rng: jax.Array) -> State:
     q0, goal = self.sample_task(rng)
+    if self.config.task == "reach-payload":
+      # fold_in: the start and goal stay those of `reach` for the same key.
+      return self.reset_to(q0, goal, self.sample_system(jax.random.fold_in(rng, 2)))
     return self.reset_to(q0, goal)
 
-  def reset_to(self, q0: jax.Array, goal: jax.Array) -> State:
-    """Resets to given start link angles (motors at the same angles, at rest) and goal."""
+  def reset_to(self, q0: jax.Array, goal: jax.Array, sys: SeaSystem | None = None) -> State:
+    """Resets to given start link angles (motors at the same angles, at rest) and goal.
+
+    Args:
+      q0: `[3]` start link angles, rad.
+      goal: `[3]` goal, rad.
+      sys: this episode's physical parameters, kept in `info['sys']` and used by every step in
+        place of `env.sys`; None: `env.sys` (and no `info['sys']`).
+    """
     idx = self.index
     data = self._backend.module.make_data(self._backend.model)
     qpos = data.qpos.at[idx.q_qpos].set(q0).at[idx.theta_qpos].set(q0)
     data = data.replace(qpos=qpos, qvel=jnp.zeros_like(data.qvel))
     zeros = jnp.zeros(3)
     info = {"goal": goal, "start": q0, "ctrl": zeros, "q_ref": q0}
-    obs = self._observe(data, goal)
+    if sys is not None:
+      info["sys"] = sys
+    obs = self._observe(data, goal, sys)
     metrics = self._metrics(data, goal, zeros, jnp.zeros(()), jnp.zeros(()), jnp.zeros(()),
                             self._reward_terms(data, goal, zeros)[1])
     return State(pipeline_state=data, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()),
@@ -307,8 +343,9 @@ class SeaEnv(Env):
     a = jnp.clip(jnp.nan_to_num(action, nan=0.0, posinf=1.0, neginf=-1.0), -1.0, 1.0)
     clipped = jnp.sum(jnp.isfinite(action) & (jnp.abs(action) > 1.0)).astype(float)
 
-    physics = self._backend.with_system(idx, self.sys, self._linear)
-    law = self.spring_law.replace(stiffness=self.sys.stiffness)
+    sys = state.info.get("sys", self.sys)  # the episode's own parameters, where it has them
+    physics = self._backend.with_system(idx, sys, self._linear)
+    law = self.spring_law.replace(stiffness=sys.stiffness)
     if cfg.action_mode == "torque":
       q_ref = state.info["q_ref"]
       ref = None
@@ -352,7 +389,7 @@ class SeaEnv(Env):
                **self._metrics(data, goal, ctrl, blowup, bad_action, clipped, terms)}
     # Belt and braces: a state that was already non-finite (set from outside) still yields a
     # finite observation.
-    obs = jnp.nan_to_num(self._observe(data, goal), nan=0.0, posinf=0.0, neginf=0.0)
+    obs = jnp.nan_to_num(self._observe(data, goal, state.info.get("sys")), nan=0.0, posinf=0.0, neginf=0.0)
     return state.replace(pipeline_state=data, obs=obs, reward=reward,
                          done=done, metrics=metrics, info=info)
 
@@ -367,19 +404,21 @@ class SeaEnv(Env):
     return {"q": data.qpos[idx.q_qpos], "qvel": data.qvel[idx.q_dof],
             "theta": data.qpos[idx.theta_qpos], "thetavel": data.qvel[idx.theta_dof]}
 
-  def spring_torques(self, data) -> jax.Array:
-    """`[3]` spring torques on the links, `spring(theta - q)`, with this env's stiffness."""
+  def spring_torques(self, data, sys: SeaSystem | None = None) -> jax.Array:
+    """`[3]` spring torques on the links, `spring(theta - q)`, with the stiffness of `sys`
+    (an episode's `info['sys']`) or else this env's."""
     s = self.joint_state(data)
-    return dynamics.spring_torque(self.spring_law.replace(stiffness=self.sys.stiffness),
+    sys = self.sys if sys is None else sys
+    return dynamics.spring_torque(self.spring_law.replace(stiffness=sys.stiffness),
                                   s["theta"] - s["q"])
 
-  def _observe(self, data, goal: jax.Array) -> jax.Array:
+  def _observe(self, data, goal: jax.Array, sys: SeaSystem | None = None) -> jax.Array:
     s = self.joint_state(data)
     q = s["q"]
     frac = self.step_index(data).astype(float) / self.config.horizon
     return jnp.concatenate([
         wrap_error(q, goal), jnp.sin(q), jnp.cos(q), VELOCITY_SCALE * s["qvel"],
-        self.spring_torques(data) / self._torque_limit, VELOCITY_SCALE * s["thetavel"],
+        self.spring_torques(data, sys) / self._torque_limit, VELOCITY_SCALE * s["thetavel"],
         goal / self._half_width, frac[None],
     ])
 

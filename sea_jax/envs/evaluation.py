@@ -139,7 +139,7 @@ def record_episode(env, policy_fn: PolicyFn, episode: int = 0,
     js = env.joint_state(s.pipeline_state)
     return {"time": s.pipeline_state.time, "q": js["q"], "theta": js["theta"],
             "qvel": js["qvel"], "thetavel": js["thetavel"],
-            "spring_torque": env.spring_torques(s.pipeline_state),
+            "spring_torque": env.spring_torques(s.pipeline_state, s.info.get("sys")),
             "motor_torque": s.info["ctrl"], "reward": s.reward, "qpos": s.pipeline_state.qpos}
 
   def body(s, t):
