@@ -36,5 +36,6 @@ ALGOS: dict[str, Algo] = {
     "sac": Algo("sea_jax.agents.sac", "SACConfig"),
     "ddpg": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", False),)),
     "td3": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", True),)),
+    "demo-dpg": Algo("sea_jax.agents.demo_dpg", "DemoDPGConfig"),
 }
 """Every algorithm, by the name the CLI and the benchmarks use."""

@@ -214,9 +214,11 @@ class DMPWrapper(Wrapper):
   Attributes:
     params: the fitted DMP (start and goal are replaced per episode).
     k_c: phase-stopping coupling gain, 1/rad^2 (0: none).
+    goal_offset: `[3]` added to every episode's DMP goal (a learned correction), rad.
   """
 
-  def __init__(self, env: env_lib.SeaEnv, params: dmp.DMPParams, k_c: float = 0.0):
+  def __init__(self, env: env_lib.SeaEnv, params: dmp.DMPParams, k_c: float = 0.0,
+               goal_offset: jax.Array | None = None):
     super().__init__(env)
     if env.config.action_mode != "position":
       raise ValueError(f"action_mode: got {env.config.action_mode!r}; the DMP drives the env's "
@@ -226,6 +228,7 @@ class DMPWrapper(Wrapper):
     if params.n_dof != 3:
       raise ValueError(f"params: got a DMP of {params.n_dof} joints, the arm has 3")
     self.params, self.k_c = params, float(k_c)
+    self.goal_offset = jnp.zeros(3) if goal_offset is None else jnp.asarray(goal_offset)
 
   @property
   def observation_size(self) -> int:
@@ -254,7 +257,7 @@ class DMPWrapper(Wrapper):
     state = self.env.reset(rng)
     p = retarget(self.params, state.info["start"], state.info["goal"])
     info = {**state.info, "dmp": dmp.init(p), "dmp_q0": p.q0, "dmp_g": p.g,
-            "dmp_weights": self.params.weights, "dmp_goal_offset": jnp.zeros(3)}
+            "dmp_weights": self.params.weights, "dmp_goal_offset": self.goal_offset}
     return self._with_obs(state.replace(info=info))
 
   def step(self, state: State, action: jax.Array) -> State:

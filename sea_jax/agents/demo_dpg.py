@@ -1,0 +1,695 @@
+"""Learning from one demonstration: a DMP nominal controller and a DPG feedback law around it.
+
+The method of Bagge Carlson et al. (Lund, "Fast learning of assembly tasks using dynamic movement
+primitives and deterministic policy gradients"). A DMP fitted to ONE demonstration
+(`sea_jax.envs.demonstration`, the shipped one or `DemoDPGConfig.demo`) drives the arm through
+the env's internal position controller, retargeted to each episode's start and goal and run
+inside the env state (`DMPWrapper`, so auto-reset and evaluation see it). An actor-critic learns
+the feedback law around it, off-policy:
+
+    mu(s) = DMP(s) + theta^T phi(s)                      # variant 'linear' (the source's shallow)
+    mu(s) = DMP(s) + c tanh(MLP(s))                      # variant 'deep', c = residual_scale
+
+Linear variant: the critic compatible with the deterministic policy (Silver et al. 2014,
+COPDAC-Q), with `w(s) = W^T phi(s)` (`W` the shape of `theta`) and `V_v(s) = v^T phi_V(s)`,
+`phi_V = [phi, phi^2]`:
+
+    Q(s, u)  = (u - mu(s))^T w(s) + V_v(s),              so  grad_u Q(s, u) = w(s)
+    delta    = r + gamma d Q(s', mu(s')) - Q(s, u)  =  r + gamma d V_v(s') - Q(s, u)
+    W, v    += a_w, a_v * mean_b delta grad_{W, v} Q(s, u)         # TD(0) on the batch
+    theta   += a_theta * mean_b grad_theta mu(s) w(s)              # the DPG, grad_u Q at u = mu
+
+on the batch of all parallel envs' latest transitions (or, with `use_replay`, a minibatch of
+the replay buffer). The steps are taken by `optimizer` (`sgd`: exactly the updates above; `adam`,
+the default: the same directions with Adam's per-parameter step sizes, because the features'
+scales differ by orders of magnitude). Deep variant: DDPG/TD3's losses (`sea_jax.agents.ddpg`:
+`td_targets`, `critic_loss`, `actor_loss`, target networks, smoothing) with the DMP as the actor's
+offset, from the replay buffer.
+
+Demonstration phase: for the first `demo_phase_steps` env steps only the critic learns, from
+DMP-only rollouts (the behaviour is the DMP plus exploration noise, the actor being the DMP
+alone at its initial value); the actor moves afterwards. A demonstration file holds link angles
+only, not the env's full observation (motor angles, spring torques), so its own samples cannot
+be replayed as transitions; the DMP-only rollouts from the demonstration's start to its goal on
+the nominal arm are the demonstration.
+
+`learn_dmp`: the DMP's weights and a goal offset become actor parameters (initial values: the
+one-demonstration fit and 0). The gradient reaches them through the DMP's step from the state
+in the observation (one control step; the DMP's state itself is part of the env state and
+follows the learned weights, which the learner writes into the envs' `info` before each step).
+
+Data parallel like the other agents: one `TrainState` pytree on a 1-D mesh, envs and replay
+sharded, everything else replicated with `pmean`-averaged gradients.
+
+The learner also runs on any Brax env with actions in [-1, 1] (then without a DMP: the nominal
+is 0 and `features` must be 'obs'), which the tests use for a linear system with a quadratic
+cost, where the optimal `theta` is the LQR gain.
+
+Public API:
+  `DemoDPGConfig`: settings.
+  `make_trainer(config, env) -> loop.Trainer`.
+  `policy_env(config, env, params)`: the env a trained policy acts in (the DMPWrapper with the
+    learned DMP), for evaluation and rendering.
+  `features`, `compatible_q`, `linear_critic_loss`, `dpg_objective`: the linear variant's pieces.
+  `train(config, env, rng, progress_fn)`: Brax's shape.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from brax.envs.base import Env
+from brax.envs.base import State as EnvState
+from flax import struct
+from jax.sharding import PartitionSpec as P
+
+from sea_jax.agents import ddpg
+from sea_jax.agents import loop
+from sea_jax.agents import networks
+from sea_jax.agents import parallel
+from sea_jax.agents import replay
+from sea_jax.control import dmp
+from sea_jax.envs import demonstration
+from sea_jax.envs import env as env_lib
+from sea_jax.envs import evaluation
+
+Params = Any
+AXIS = parallel.AXIS
+VARIANTS = ("linear", "deep")
+FEATURES = ("tracking", "obs")
+OPTIMIZERS = ("adam", "sgd")
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoDPGConfig:
+  """Settings of a learning-from-demonstration run, validated on construction.
+
+  Env steps count single-env control steps; `num_envs`, `batch_size` and `replay_size` are
+  totals over all devices.
+  """
+
+  variant: str = "linear"
+  """'linear' (mu = DMP + theta^T phi, compatible critic) or 'deep' (mu = DMP + MLP, TD3)."""
+  features: str = "tracking"
+  """Features phi(s) of the linear variant: 'tracking' (DMP tracking error, link velocity,
+  spring torque, sin q, cos q, phase, 1; `[17]`) or 'obs' (the observation and 1). Any env that
+  is not a SeaEnv needs 'obs'."""
+  demo: Optional[str] = None
+  """Demonstration file (.npz or .csv, `dmp.load_demo`'s format); None: the shipped one
+  (`sea_jax.envs.demonstration.DEMO_PATH`)."""
+  k_c: float = 0.0
+  """Phase-stopping coupling of the DMP, `tau_eff = tau (1 + k_c |q - q_ref|^2)`, 1/rad^2."""
+  learn_dmp: bool = False
+  """The DMP's weights and goal offset are actor parameters too (the fit is the initial value)."""
+  num_timesteps: int = 20_000_000
+  """Env steps to train for (rounded up to whole chunks)."""
+  num_envs: int = 256
+  """Envs stepped in parallel (over all devices)."""
+  steps_per_chunk: int = 100
+  """Vectorized env steps (each followed by the updates) per compiled chunk."""
+  demo_phase_steps: int = 128_000
+  """Env steps at the start in which only the critic learns (from DMP-only rollouts); the actor
+  learns afterwards. The default is one episode of each of the 256 envs."""
+  episode_length: Optional[int] = None
+  """Time limit of training episodes (truncation); None: the env's `episode_length`."""
+  discount: float = 0.98
+  """Discount factor gamma per control step, in [0, 1)."""
+  reward_scale: float = 1.0
+  """Factor on rewards in the critic target."""
+  noise_std: float = 0.02
+  """Std of the Gaussian exploration noise on the actions (action units; 0.02 is 0.06-0.08 rad
+  of link reference on the SEA arm)."""
+  optimizer: str = "adam"
+  """Step rule of every update: 'adam' or 'sgd' (the plain updates of Silver et al.)."""
+  actor_learning_rate: float = 3e-4
+  """Step size a_theta of the feedback law (theta, or the MLP)."""
+  critic_learning_rate: float = 3e-3
+  """Step size a_w of the compatible critic's W (linear), or of the critics (deep)."""
+  value_learning_rate: float = 3e-3
+  """Step size a_v of the baseline V_v (linear variant)."""
+  dmp_learning_rate: float = 1e-3
+  """Step size of the DMP's weights and goal offset (with `learn_dmp`)."""
+  use_replay: bool = False
+  """Linear variant: learn from replay minibatches instead of the latest batch of transitions
+  (the deep variant always does)."""
+  replay_size: int = 500_000
+  """Replay capacity in transitions (over all devices)."""
+  batch_size: int = 512
+  """Replay minibatch size (over all devices)."""
+  grad_updates_per_step: int = 1
+  """Updates after each vectorized env step."""
+  hidden_sizes: tuple[int, ...] = (64, 64)
+  """Deep variant: hidden widths of the actor's MLP and of each critic."""
+  residual_scale: float = 0.1
+  """Deep variant: bound c of the MLP's correction, `c tanh(.)`, in action units."""
+  tau: float = 0.005
+  """Deep variant: target-network soft-update rate, in (0, 1] (not a DMP time constant)."""
+  td3: bool = True
+  """Deep variant: TD3's twin critics, target smoothing and delayed actor updates."""
+  policy_noise: float = 0.02
+  """Deep variant with td3: std of the target smoothing noise, action units."""
+  noise_clip: float = 0.05
+  """Deep variant with td3: the smoothing noise is clipped to +-noise_clip."""
+  policy_delay: int = 2
+  """Deep variant with td3: critic steps per actor and target update."""
+  seed: int = 0
+  """Seed of the run when `train` gets no `rng`."""
+  eval_every: int = 1
+  """Evaluate before training and after every this many chunks (and after the last); 0: only
+  after the last."""
+  eval_episodes: int = evaluation.EVAL_EPISODES
+  """Episodes of an evaluation (TASK_SPEC: 256)."""
+  eval_seed: int = evaluation.EVAL_SEED
+  """Seed of the evaluation episodes (TASK_SPEC's fixed one)."""
+  stop_success_rate: Optional[float] = None
+  """Stop after the first evaluation whose success rate is >= this; None: never."""
+  num_devices: Optional[int] = None
+  """Devices to train on; None: all."""
+
+  def __post_init__(self):
+    def integer(name, low):
+      v = getattr(self, name)
+      if not isinstance(v, int) or isinstance(v, bool) or v < low:
+        raise ValueError(f"{name}: got {v!r}, must be an integer >= {low}")
+
+    for name in ("num_timesteps", "num_envs", "steps_per_chunk", "replay_size", "batch_size",
+                 "grad_updates_per_step", "policy_delay", "eval_episodes"):
+      integer(name, 1)
+    for name in ("demo_phase_steps", "seed", "eval_every", "eval_seed"):
+      integer(name, 0)
+    if self.episode_length is not None:
+      integer("episode_length", 1)
+    if self.num_devices is not None:
+      integer("num_devices", 1)
+    for name, allowed in (("variant", VARIANTS), ("features", FEATURES),
+                          ("optimizer", OPTIMIZERS)):
+      if getattr(self, name) not in allowed:
+        raise ValueError(f"{name}: got {getattr(self, name)!r}, allowed {allowed}")
+    if not 0.0 <= self.discount < 1.0:
+      raise ValueError(f"discount: got {self.discount}, must be in [0, 1)")
+    if not 0.0 < self.tau <= 1.0:
+      raise ValueError(f"tau: got {self.tau}, must be in (0, 1]")
+    for name in ("actor_learning_rate", "critic_learning_rate", "value_learning_rate",
+                 "dmp_learning_rate", "residual_scale"):
+      if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+        raise ValueError(f"{name}: got {getattr(self, name)}, must be finite and > 0")
+    for name in ("noise_std", "policy_noise", "noise_clip", "k_c"):
+      if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+        raise ValueError(f"{name}: got {getattr(self, name)}, must be finite and >= 0")
+    if self.replay_size < self.batch_size:
+      raise ValueError(f"replay_size: got {self.replay_size}, must be >= batch_size "
+                       f"({self.batch_size})")
+    if not isinstance(self.hidden_sizes, tuple) or not all(
+        isinstance(h, int) and h >= 1 for h in self.hidden_sizes):
+      raise ValueError(f"hidden_sizes: got {self.hidden_sizes!r}, must be a tuple of integers >= 1")
+    if self.demo is not None and not isinstance(self.demo, str):
+      raise ValueError(f"demo: got {self.demo!r}, must be a file path or None")
+    if self.stop_success_rate is not None and not 0.0 <= self.stop_success_rate <= 1.0:
+      raise ValueError(f"stop_success_rate: got {self.stop_success_rate}, must be in [0, 1]")
+
+  @property
+  def env_steps_per_chunk(self) -> int:
+    """Env steps of one chunk (all envs, all devices)."""
+    return self.steps_per_chunk * self.num_envs
+
+  @property
+  def replays(self) -> bool:
+    """Whether the updates sample the replay buffer (always for the deep variant)."""
+    return self.variant == "deep" or self.use_replay
+
+
+# --------------------------------------------------------------------------------------------
+# The linear variant's pieces (pure).
+# --------------------------------------------------------------------------------------------
+
+
+def features(kind: str, obs: jax.Array) -> jax.Array:
+  """Features phi(s) of the linear feedback law and its compatible critic.
+
+  Args:
+    kind: 'tracking' (a `DMPWrapper` observation: tracking error `[25:28]`, link velocity / 10
+      `[9:12]`, spring torque / limit `[12:15]`, sin q and cos q `[3:9]`, phase `[28]`, 1) or
+      'obs' (the observation and 1).
+    obs: `[..., obs_size]`.
+
+  Returns:
+    `[..., 17]` ('tracking') or `[..., obs_size + 1]` ('obs').
+  """
+  one = jnp.ones(obs.shape[:-1] + (1,), obs.dtype)
+  if kind == "obs":
+    return jnp.concatenate([obs, one], axis=-1)
+  return jnp.concatenate([obs[..., 25:28], obs[..., 9:12], obs[..., 12:15], obs[..., 3:9],
+                          obs[..., 28:29], one], axis=-1)
+
+
+def value_features(phi: jax.Array) -> jax.Array:
+  """Features of the baseline `V_v(s) = v^T phi_V(s)`: `phi_V = [phi, phi^2]`, `[..., 2 n]`."""
+  return jnp.concatenate([phi, phi**2], axis=-1)
+
+
+def compatible_q(critic: Params, phi: jax.Array, u: jax.Array, mu: jax.Array) -> jax.Array:
+  """The compatible critic `Q(s, u) = (u - mu(s))^T W^T phi(s) + v^T phi_V(s)`.
+
+  Args:
+    critic: `{'w': [n, action_size], 'v': [2 n]}`.
+    phi: `[B, n]` features of s.
+    u: `[B, action_size]` actions.
+    mu: `[B, action_size]` the policy's actions at s.
+
+  Returns:
+    `[B]`; its gradient in `u` is `w(s) = W^T phi(s)`.
+  """
+  return jnp.sum((u - mu) * (phi @ critic["w"]), axis=-1) + value_features(phi) @ critic["v"]
+
+
+def linear_critic_loss(critic: Params, phi: jax.Array, u: jax.Array, mu: jax.Array,
+                       target: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """`mean_b (y_b - Q(s_b, u_b))^2 / 2`; its negative gradient is `mean_b delta_b grad Q`.
+
+  Args:
+    critic: the compatible critic.
+    phi, u, mu: as `compatible_q`.
+    target: `[B]` TD targets `y = r + gamma d V_v(s')` (no gradient).
+
+  Returns:
+    The loss and `[B]` TD errors delta.
+  """
+  delta = target - compatible_q(critic, phi, u, mu)
+  return 0.5 * jnp.mean(delta**2), delta
+
+
+def dpg_objective(actor: Params, mu_fn: Callable[[Params, jax.Array], jax.Array], critic: Params,
+                  obs: jax.Array, phi: jax.Array) -> jax.Array:
+  """`-mean_b w(s_b)^T mu(s_b)` with `w(s) = W^T phi(s)` held fixed: its negative gradient is the
+  deterministic policy gradient `mean_b grad mu(s_b) grad_u Q(s_b, u)|_{u = mu(s_b)}`.
+
+  Args:
+    actor: the actor's parameters.
+    mu_fn: `mu_fn(actor, obs [B, obs_size]) -> [B, action_size]`.
+    critic: the compatible critic.
+    obs: `[B, obs_size]`.
+    phi: `[B, n]` features of obs.
+  """
+  w = jax.lax.stop_gradient(phi @ critic["w"])
+  return -jnp.mean(jnp.sum(w * mu_fn(actor, obs), axis=-1))
+
+
+# --------------------------------------------------------------------------------------------
+# State.
+# --------------------------------------------------------------------------------------------
+
+
+class PolicyParams(NamedTuple):
+  """What the policy needs: the actor's parameters (theta or the MLP, and with `learn_dmp`
+  `dmp_weights` `[3, n_basis]` and `goal_offset` `[3]`)."""
+
+  actor: Params
+
+
+@struct.dataclass
+class TrainState:
+  """Everything a run carries; a global pytree over the device mesh.
+
+  Sharded along the mesh: `env_state`, `episode_steps`, `episode_metrics`, `replay.data`.
+  Replicated: the rest. The linear variant keeps its target copies equal to the online
+  parameters (unused) so that both variants have one state layout.
+
+  Attributes:
+    actor: the actor's parameters (see `PolicyParams`).
+    critic: `{'w', 'v'}` (linear) or the critic ensemble's parameters (deep).
+    target_actor, target_critic: target networks (deep).
+    actor_opt_state, critic_opt_state: optimizer states.
+    replay: the replay buffers (one per device; capacity 1 where unused).
+    env_state: `[num_envs]` batched env state (with the DMP in `info`).
+    episode_steps: `[num_envs]` int32 env steps into the current episode.
+    episode_metrics: `[num_envs]` per key: sums over the current episode.
+    rng: `[2]` key of the run.
+    env_steps: `[]` int32 env steps taken (all envs).
+    grad_steps: `[]` int32 critic updates taken.
+  """
+
+  actor: Params
+  critic: Params
+  target_actor: Params
+  target_critic: Params
+  actor_opt_state: optax.OptState
+  critic_opt_state: optax.OptState
+  replay: replay.ReplayState
+  env_state: EnvState
+  episode_steps: jax.Array
+  episode_metrics: dict[str, jax.Array]
+  rng: jax.Array
+  env_steps: jax.Array
+  grad_steps: jax.Array
+
+
+def _state_specs() -> TrainState:
+  rep, shard = P(), P(AXIS)
+  return TrainState(
+      actor=rep, critic=rep, target_actor=rep, target_critic=rep, actor_opt_state=rep,
+      critic_opt_state=rep, replay=replay.ReplayState(data=shard, position=rep, size=rep),
+      env_state=shard, episode_steps=shard, episode_metrics=shard, rng=rep, env_steps=rep,
+      grad_steps=rep)
+
+
+def load_dmp(config: DemoDPGConfig) -> dmp.DMPParams:
+  """The DMP of `config.demo` (or the shipped demonstration), fitted on the host.
+
+  Raises:
+    ValueError: one line, naming the file, for a missing or bad demonstration.
+  """
+  return demonstration.fit(demonstration.load(config.demo))
+
+
+def policy_env(config: DemoDPGConfig, env: Env, params: Optional[PolicyParams] = None,
+               base_dmp: Optional[dmp.DMPParams] = None) -> Env:
+  """The env a trained policy acts in: a `SeaEnv` wrapped in the `DMPWrapper` of the run's DMP
+  (with the learned weights and goal offset in `params`, under `learn_dmp`); any other env as
+  it is. Evaluation and rendering of a run use this env with `make_policy(params)`.
+
+  Args:
+    config: the run's settings.
+    env: the unwrapped env (e.g. the task's full-length `SeaEnv`).
+    params: the policy's parameters (may be traced); None: the fitted DMP.
+    base_dmp: the fitted DMP; None: fitted from `config.demo`.
+  """
+  if not isinstance(env, env_lib.SeaEnv):
+    return env
+  base = load_dmp(config) if base_dmp is None else base_dmp
+  offset = None
+  if params is not None and config.learn_dmp:
+    base = base.replace(weights=jnp.asarray(params.actor["dmp_weights"]))
+    offset = jnp.asarray(params.actor["goal_offset"])
+  return demonstration.DMPWrapper(env, base, config.k_c, goal_offset=offset)
+
+
+# --------------------------------------------------------------------------------------------
+# The trainer.
+# --------------------------------------------------------------------------------------------
+
+
+def _optimizer(config: DemoDPGConfig, rates: dict[str, float]) -> optax.GradientTransformation:
+  """One optimizer per top-level parameter group, each with its own step size."""
+  make = optax.adam if config.optimizer == "adam" else optax.sgd
+  return optax.multi_transform({k: make(lr) for k, lr in rates.items()},
+                               lambda params: {k: k for k in params})
+
+
+def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
+  """Builds the pure functions of a run on `env` (see `sea_jax.agents.loop.Trainer`).
+
+  A `SeaEnv` (position mode) is wrapped in the `DMPWrapper` of the demonstration's DMP; its
+  evaluation is TASK_SPEC's (`eval_episodes` episodes from `eval_seed` on the task's full-length
+  env, `evaluate(state, rng)` ignores `rng`). Other envs run without a DMP (nominal 0) and are
+  evaluated on `eval_episodes` episodes of their `episode_length` (`eval/episode_<metric>`: the
+  metrics summed over an episode).
+
+  Raises:
+    ValueError: a bad demonstration file (naming it), 'tracking' features or `learn_dmp` on an
+      env that is not a SeaEnv, sizes that do not divide by the devices.
+  """
+  mesh = parallel.make_mesh(config.num_devices)
+  num_devices = mesh.devices.size
+  for name in ("num_envs", "batch_size"):
+    if getattr(config, name) % num_devices:
+      raise ValueError(f"{name}: got {getattr(config, name)}, must be divisible by the "
+                       f"{num_devices} devices")
+  local_envs = config.num_envs // num_devices
+  local_batch = config.batch_size // num_devices
+
+  sea = isinstance(env, env_lib.SeaEnv)
+  if not sea and (config.features != "obs" or config.learn_dmp):
+    raise ValueError(f"features: got {config.features!r}{' with learn_dmp' * config.learn_dmp}; "
+                     "an env that is not a SeaEnv has no DMP: use features='obs', learn_dmp=False")
+  base_dmp = load_dmp(config) if sea else None
+  train_env = policy_env(config, env, base_dmp=base_dmp)
+  episode_length = config.episode_length or getattr(env, "episode_length", None)
+  if not isinstance(episode_length, int):
+    raise ValueError("episode_length: got None and the env has no integer `episode_length`")
+  obs_size, action_size = train_env.observation_size, env.action_size
+  dt = float(env.dt) if sea else 0.0
+  capacity = config.replay_size // num_devices if config.replays else local_envs
+  buffer = replay.make_ring_buffer(capacity)
+
+  # ---------------------------------------------------------------- the actor
+  def nominal(actor: Params, obs: jax.Array) -> jax.Array:
+    if not sea:
+      return jnp.zeros(obs.shape[:-1] + (action_size,), obs.dtype)
+    if not config.learn_dmp:
+      return obs[..., demonstration.NOMINAL]
+    return demonstration.nominal_action(base_dmp, obs, dt, config.k_c, actor["dmp_weights"],
+                                        actor["goal_offset"])
+
+  mlp = networks.make_deterministic_actor(obs_size, action_size, config.hidden_sizes)
+  n_features = features(config.features, jnp.zeros((1, obs_size))).shape[-1]
+
+  def mu(actor: Params, obs: jax.Array) -> jax.Array:
+    """The deterministic policy, `[B, obs_size] -> [B, action_size]`."""
+    if config.variant == "linear":
+      return nominal(actor, obs) + features(config.features, obs) @ actor["theta"]
+    return jnp.clip(nominal(actor, obs) + config.residual_scale * mlp.apply(actor["mlp"], obs),
+                    -1.0, 1.0)
+
+  def init_actor(rng) -> Params:
+    if config.variant == "linear":
+      actor = {"theta": jnp.zeros((n_features, action_size))}
+    else:
+      actor = {"mlp": mlp.init(rng)}
+    if config.learn_dmp:
+      actor.update(dmp_weights=base_dmp.weights, goal_offset=jnp.zeros(3))
+    return actor
+
+  actor_rates = {"theta": config.actor_learning_rate, "mlp": config.actor_learning_rate,
+                 "dmp_weights": config.dmp_learning_rate, "goal_offset": config.dmp_learning_rate}
+  actor_opt = _optimizer(config, actor_rates)
+
+  # ---------------------------------------------------------------- the critic
+  if config.variant == "deep":
+    critic_net = networks.make_critic(obs_size, action_size, config.hidden_sizes,
+                                      num_critics=2 if config.td3 else 1)
+    nets = ddpg.DDPGNetworks(actor=networks.Network(init=init_actor, apply=mu), critic=critic_net)
+    critic_opt = _optimizer(config, {"params": config.critic_learning_rate})
+  else:
+    critic_opt = _optimizer(config, {"w": config.critic_learning_rate,
+                                     "v": config.value_learning_rate})
+
+  def init_critic(rng) -> Params:
+    if config.variant == "deep":
+      return critic_net.init(rng)
+    return {"w": jnp.zeros((n_features, action_size)), "v": jnp.zeros((2 * n_features,))}
+
+  smoothing = config.policy_noise if (config.variant == "deep" and config.td3) else 0.0
+  actor_delay = config.policy_delay if (config.variant == "deep" and config.td3) else 1
+
+  def device_rng(rng):
+    return jax.random.fold_in(rng, jax.lax.axis_index(AXIS))
+
+  def with_dmp(env_state: EnvState, actor: Params) -> EnvState:
+    """The envs' DMP follows the learned one (learn_dmp)."""
+    if not config.learn_dmp:
+      return env_state
+    n = env_state.reward.shape[0]
+    info = {**env_state.info,
+            "dmp_weights": jnp.broadcast_to(actor["dmp_weights"], (n,) + base_dmp.weights.shape),
+            "dmp_goal_offset": jnp.broadcast_to(actor["goal_offset"], (n, 3))}
+    return env_state.replace(info=info)
+
+  # ---------------------------------------------------------------- init (per device)
+  def local_init(rng):
+    k_actor, k_critic, k_env, k_run = jax.random.split(rng, 4)
+    actor, critic = init_actor(k_actor), init_critic(k_critic)
+    env_state = jax.vmap(train_env.reset)(jax.random.split(device_rng(k_env), local_envs))
+    env_state = with_dmp(env_state, actor)
+    zeros_obs = jnp.zeros((obs_size,), jnp.float32)
+    example = ddpg.Transition(obs=zeros_obs, action=jnp.zeros((action_size,), jnp.float32),
+                              reward=jnp.zeros(()), discount=jnp.zeros(()), next_obs=zeros_obs)
+    zeros = jnp.zeros((local_envs,))
+    return TrainState(
+        actor=actor, critic=critic, target_actor=actor, target_critic=critic,
+        actor_opt_state=actor_opt.init(actor), critic_opt_state=critic_opt.init(critic),
+        replay=buffer.init(example), env_state=env_state,
+        episode_steps=jnp.zeros((local_envs,), jnp.int32),
+        episode_metrics={k: zeros for k in (*env_state.metrics, "reward")},
+        rng=k_run, env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
+
+  # ---------------------------------------------------------------- one update
+  def apply(opt, grads, opt_state, params):
+    grads = jax.lax.pmean(grads, AXIS)
+    updates, opt_state = opt.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+  def linear_update(ts: TrainState, batch: ddpg.Transition, actor_moves: jax.Array):
+    phi = features(config.features, batch.obs)
+    m = jax.lax.stop_gradient(mu(ts.actor, batch.obs))
+    next_v = value_features(features(config.features, batch.next_obs)) @ ts.critic["v"]
+    # Q(s', mu(s')) = V_v(s'): the advantage term vanishes at u = mu.
+    target = jax.lax.stop_gradient(config.reward_scale * batch.reward
+                                   + config.discount * batch.discount * next_v)
+    (c_loss, delta), c_grads = jax.value_and_grad(linear_critic_loss, has_aux=True)(
+        ts.critic, phi, batch.action, m, target)
+    # The actor steps along the critic of before this update (simultaneous, as COPDAC-Q).
+    a_obj, a_grads = jax.value_and_grad(dpg_objective)(ts.actor, mu, ts.critic, batch.obs, phi)
+    critic, critic_opt_state = apply(critic_opt, c_grads, ts.critic_opt_state, ts.critic)
+    actor, actor_opt_state = jax.lax.cond(
+        actor_moves, lambda: apply(actor_opt, a_grads, ts.actor_opt_state, ts.actor),
+        lambda: (ts.actor, ts.actor_opt_state))
+    ts = ts.replace(critic=critic, critic_opt_state=critic_opt_state, actor=actor,
+                    actor_opt_state=actor_opt_state, target_actor=actor, target_critic=critic,
+                    grad_steps=ts.grad_steps + 1)
+    return ts, {"critic_loss": jax.lax.pmean(c_loss, AXIS),
+                "actor_loss": jax.lax.pmean(a_obj, AXIS),
+                "td_error": jax.lax.pmean(jnp.mean(jnp.abs(delta)), AXIS)}
+
+  def deep_update(ts: TrainState, batch: ddpg.Transition, actor_moves: jax.Array, rng):
+    next_action = ddpg.target_actions(mu(ts.target_actor, batch.next_obs), rng, smoothing,
+                                      config.noise_clip)
+    next_q = critic_net.apply(ts.target_critic, batch.next_obs, next_action)
+    target = ddpg.td_targets(batch.reward, batch.discount, next_q, config.discount,
+                             config.reward_scale)
+    (c_loss, q), c_grads = jax.value_and_grad(ddpg.critic_loss, has_aux=True)(
+        ts.critic, nets, batch.obs, batch.action, target)
+    critic, critic_opt_state = apply(critic_opt, c_grads, ts.critic_opt_state, ts.critic)
+    grad_steps = ts.grad_steps + 1
+    ts = ts.replace(critic=critic, critic_opt_state=critic_opt_state, grad_steps=grad_steps)
+
+    def actor_and_targets(ts):
+      a_loss, a_grads = jax.value_and_grad(ddpg.actor_loss)(ts.actor, nets, ts.critic, batch.obs)
+      actor, actor_opt_state = apply(actor_opt, a_grads, ts.actor_opt_state, ts.actor)
+      return ts.replace(
+          actor=actor, actor_opt_state=actor_opt_state,
+          target_actor=ddpg.soft_update(ts.target_actor, actor, config.tau),
+          target_critic=ddpg.soft_update(ts.target_critic, ts.critic, config.tau)
+      ), jax.lax.pmean(a_loss, AXIS)
+
+    def critic_targets_only(ts):
+      return ts.replace(target_critic=ddpg.soft_update(ts.target_critic, ts.critic, config.tau)
+                        ), jnp.zeros(())
+
+    due = actor_moves & (grad_steps % actor_delay == 0)
+    ts, a_loss = jax.lax.cond(due, actor_and_targets, critic_targets_only, ts)
+    return ts, {"critic_loss": jax.lax.pmean(c_loss, AXIS), "actor_loss": a_loss,
+                "td_error": jax.lax.pmean(jnp.mean(jnp.abs(q - target[:, None])), AXIS)}
+
+  def learn(ts: TrainState, transition: ddpg.Transition, rng):
+    actor_moves = ts.env_steps >= config.demo_phase_steps
+
+    def one(ts, key):
+      k_sample, k_smooth = jax.random.split(device_rng(key))
+      batch = buffer.sample(ts.replay, k_sample, local_batch) if config.replays else transition
+      if config.variant == "linear":
+        return linear_update(ts, batch, actor_moves)
+      return deep_update(ts, batch, actor_moves, k_smooth)
+
+    ts, metrics = jax.lax.scan(one, ts, jax.random.split(rng, config.grad_updates_per_step))
+    metrics = jax.tree.map(jnp.mean, metrics)
+    metrics["actor_moves"] = actor_moves.astype(jnp.float32)
+    return ts, metrics
+
+  # ---------------------------------------------------------------- one env step
+  def train_step(ts: TrainState, _):
+    rng, k_noise, k_reset, k_learn = jax.random.split(ts.rng, 4)
+    obs = ts.env_state.obs
+    noise = config.noise_std * jax.random.normal(device_rng(k_noise), (local_envs, action_size))
+    action = jnp.clip(mu(ts.actor, obs) + noise, -1.0, 1.0)
+    out = ddpg.step_envs(train_env, episode_length, 1, with_dmp(ts.env_state, ts.actor),
+                         ts.episode_steps, action, device_rng(k_reset))
+    sums = {k: ts.episode_metrics[k] + (out.transition.reward if k == "reward" else out.metrics[k])
+            for k in ts.episode_metrics}
+    finished = out.done.astype(jnp.float32)
+    step_metrics = {"episodes": jnp.sum(finished),
+                    **{f"sum_{k}": jnp.sum(v * finished) for k, v in sums.items()}}
+    ts = ts.replace(
+        replay=buffer.insert(ts.replay, out.transition) if config.replays else ts.replay,
+        env_state=with_dmp(out.env_state, ts.actor),
+        episode_steps=jnp.where(out.done, 0, ts.episode_steps + 1),
+        episode_metrics=jax.tree.map(lambda v: jnp.where(out.done, 0.0, v), sums),
+        rng=rng, env_steps=ts.env_steps + config.num_envs)
+    ts, learn_metrics = learn(ts, out.transition, k_learn)
+    return ts, {**step_metrics, **learn_metrics}
+
+  def local_chunk(ts: TrainState):
+    ts, m = jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
+    metrics = loop.episode_metrics(m.pop("episodes"), {k[4:]: m.pop(k) for k in list(m)
+                                                       if k.startswith("sum_")})
+    metrics.update({f"train/{k}": jnp.mean(v) for k, v in m.items()})
+    metrics["train/env_steps"] = ts.env_steps
+    metrics["train/grad_steps"] = ts.grad_steps
+    return ts, metrics
+
+  specs = _state_specs()
+  shard_map = functools.partial(jax.shard_map, mesh=mesh, check_vma=False)
+  init = shard_map(local_init, in_specs=P(), out_specs=specs)
+  chunk = shard_map(local_chunk, in_specs=(specs,), out_specs=(specs, P()))
+
+  # ---------------------------------------------------------------- policy and evaluation
+  def make_policy(params: PolicyParams, deterministic: bool = True) -> loop.Policy:
+    def policy(obs, rng=None):
+      batched = obs.ndim > 1
+      o = obs if batched else obs[None]
+      action = mu(params.actor, o)
+      if not deterministic:
+        action = jnp.clip(action + config.noise_std * jax.random.normal(rng, action.shape),
+                          -1.0, 1.0)
+      return (action if batched else action[0]), {}
+    return policy
+
+  def evaluate_params(params: PolicyParams) -> dict[str, jax.Array]:
+    if sea:
+      eval_env = policy_env(config, loop.full_length_env(env), params, base_dmp)
+      policy = evaluation.obs_policy(make_policy(params))
+      return loop.evaluation_metrics(evaluation.evaluate(
+          eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed))
+    return _generic_evaluation(env, make_policy(params), config.eval_episodes, config.eval_seed)
+
+  def evaluate(ts: TrainState, rng: Optional[jax.Array] = None) -> dict[str, jax.Array]:
+    del rng  # the evaluation episodes come from config.eval_seed
+    return evaluate_params(PolicyParams(actor=ts.actor))
+
+  def policy_params(ts: TrainState) -> PolicyParams:
+    return parallel.to_host(PolicyParams(actor=ts.actor))
+
+  def env_steps(ts: TrainState) -> int:
+    return int(parallel.to_host(ts.env_steps))
+
+  return loop.Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=make_policy,
+                      policy_params=policy_params, evaluate_params=evaluate_params,
+                      env_steps=env_steps, mesh=mesh, config=config)
+
+
+def _generic_evaluation(env: Env, policy: loop.Policy, num_episodes: int, seed: int
+                        ) -> dict[str, jax.Array]:
+  """Deterministic episodes of a Brax env that is not a SeaEnv: `eval/episode_reward` and
+  `eval/episode_<m>` (metric `m` summed over the `env.episode_length` steps), means over
+  episodes."""
+  state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), num_episodes))
+
+  def body(carry, _):
+    state, sums = carry
+    state = jax.vmap(env.step)(state, policy(state.obs)[0])
+    values = {**state.metrics, "reward": state.reward}
+    return (state, {k: sums[k] + values[k] for k in sums}), None
+
+  sums = {k: jnp.zeros((num_episodes,)) for k in (*state.metrics, "reward")}
+  (_, sums), _ = jax.lax.scan(body, (state, sums), None, length=env.episode_length)
+  return {f"eval/episode_{k}": jnp.mean(v) for k, v in sums.items()}
+
+
+def train(config: DemoDPGConfig, env: Env, rng: Optional[jax.Array] = None,
+          progress_fn: Optional[loop.ProgressFn] = None
+          ) -> tuple[Callable[..., loop.Policy], PolicyParams, dict[str, float]]:
+  """Trains on `env`, Brax's way (not pure: runs chunks, calls `progress_fn` between them).
+
+  Returns:
+    `(make_policy, params, metrics)`; the policy acts in `policy_env(config, env, params)`.
+  """
+  start = time.monotonic()
+  trainer = make_trainer(config, env)
+  state, metrics = loop.run_chunks(trainer, rng, progress_fn, start)
+  return trainer.make_policy, trainer.policy_params(state), metrics
