@@ -95,8 +95,9 @@ class DemoDPGConfig:
   totals over all devices.
   """
 
-  variant: str = "linear"
-  """'linear' (mu = DMP + theta^T phi, compatible critic) or 'deep' (mu = DMP + MLP, TD3)."""
+  variant: str = "deep"
+  """'deep' (mu = DMP + MLP, TD3's critics; the default: it solved reach-payload, see README) or
+  'linear' (mu = DMP + theta^T phi, the compatible critic of the source's shallow variant)."""
   features: str = "tracking"
   """Features phi(s) of the linear variant: 'tracking' (DMP tracking error, link velocity,
   spring torque, sin q, cos q, phase, 1; `[17]`) or 'obs' (the observation and 1). Any env that
@@ -578,7 +579,9 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
                 "td_error": jax.lax.pmean(jnp.mean(jnp.abs(q - target[:, None])), AXIS)}
 
   def learn(ts: TrainState, transition: ddpg.Transition, rng):
-    actor_moves = ts.env_steps >= config.demo_phase_steps
+    # After the demonstration phase: the batch's newest data (this step, already counted in
+    # env_steps) lies past its first demo_phase_steps env steps.
+    actor_moves = ts.env_steps > config.demo_phase_steps
 
     def one(ts, key):
       k_sample, k_smooth = jax.random.split(device_rng(key))
@@ -598,8 +601,8 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
     obs = ts.env_state.obs
     noise = config.noise_std * jax.random.normal(device_rng(k_noise), (local_envs, action_size))
     action = jnp.clip(mu(ts.actor, obs) + noise, -1.0, 1.0)
-    out = ddpg.step_envs(train_env, episode_length, 1, with_dmp(ts.env_state, ts.actor),
-                         ts.episode_steps, action, device_rng(k_reset))
+    out = ddpg.step_envs(train_env, episode_length, 1, ts.env_state, ts.episode_steps, action,
+                         device_rng(k_reset))
     sums = {k: ts.episode_metrics[k] + (out.transition.reward if k == "reward" else out.metrics[k])
             for k in ts.episode_metrics}
     finished = out.done.astype(jnp.float32)
@@ -607,11 +610,13 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
                     **{f"sum_{k}": jnp.sum(v * finished) for k, v in sums.items()}}
     ts = ts.replace(
         replay=buffer.insert(ts.replay, out.transition) if config.replays else ts.replay,
-        env_state=with_dmp(out.env_state, ts.actor),
+        env_state=out.env_state,
         episode_steps=jnp.where(out.done, 0, ts.episode_steps + 1),
         episode_metrics=jax.tree.map(lambda v: jnp.where(out.done, 0.0, v), sums),
         rng=rng, env_steps=ts.env_steps + config.num_envs)
     ts, learn_metrics = learn(ts, out.transition, k_learn)
+    # The envs (reset ones included) step on with the DMP as just learned.
+    ts = ts.replace(env_state=with_dmp(ts.env_state, ts.actor))
     return ts, {**step_metrics, **learn_metrics}
 
   def local_chunk(ts: TrainState):
