@@ -56,8 +56,10 @@ import tempfile
 from typing import Any, Optional
 
 AGENTS = ("ppo", "sac", "ddpg", "td3")
-OPTIONAL_AGENTS = ("ppo_brax",)
-TASKS = ("seed", "reach")
+OPTIONAL_AGENTS = ("ppo_brax", "dmp", "demo_dpg", "demo_dpg_linear", "demo_dpg_no_demo_phase",
+                   "demo_dpg_learn_dmp")
+TASKS = ("seed", "reach", "reach-payload")
+DEFAULT_TASKS = ("seed", "reach")  # reach-payload (TASK_SPEC v2) on request: --tasks reach-payload
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 SOLVE_RATE = 0.9  # TASK_SPEC (sea_jax.envs.evaluation.SOLVE_RATE; not imported here, see main)
 
@@ -66,7 +68,7 @@ SOLVE_RATE = 0.9  # TASK_SPEC (sea_jax.envs.evaluation.SOLVE_RATE; not imported 
 # --------------------------------------------------------------------------------------------
 
 
-ACTION_MODES = {"seed": "torque", "reach": "position"}
+ACTION_MODES = {"seed": "torque", "reach": "position", "reach-payload": "position"}
 """The learners' action mode per task. `seed` (the source paper's task) in torque mode: in
 position mode its goal, the zero pose, is the reference an untrained policy already outputs, so it
 would measure nothing. `reach` in position mode (the env's default). The classical controller
@@ -77,7 +79,8 @@ def env_config(agent: str, task: str, backend: str):
   """The env of a run: TASK_SPEC's task in the action mode of `ACTION_MODES` (position mode for
   the classical controller)."""
   from sea_jax.envs import env as env_lib
-  mode = "position" if agent == "classical" else ACTION_MODES[task]
+  demo = agent == "dmp" or agent.startswith("demo_dpg")  # the DMP drives the position mode
+  mode = "position" if agent == "classical" or demo else ACTION_MODES[task]
   return env_lib.EnvConfig(task=task, action_mode=mode, backend=backend)
 
 
@@ -88,7 +91,11 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   PPO and SAC: the modules' defaults (tuned on `reach` in position mode); on `seed` in torque
   mode, PPO holds each torque for 5 control steps instead of 20 (SAC's default target entropy
   follows the action mode by itself, `sac.default_target_entropy`). DDPG and TD3: the DDPG
-  module's `SEA_SETTINGS`.
+  module's `SEA_SETTINGS`. The learning-from-demonstration rows (`sea_jax.agents.demo_dpg`, in
+  position mode, their policy acting in `demo_dpg.policy_env(config, env, params)`): `demo_dpg`
+  its defaults (deep), `demo_dpg_linear` the linear variant, `demo_dpg_no_demo_phase` without
+  the critic's demonstration phase, `demo_dpg_learn_dmp` with DMP updates, and `dmp` the DMP
+  alone (the actor never moves, so every evaluation is the DMP's).
   """
   long = dict(num_timesteps=200_000_000)
   if agent in ("ppo", "ppo_brax"):
@@ -97,6 +104,13 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
       config = ppo.PPOConfig(action_repeat=5, discounting=0.95, unroll_length=16, **long)
     else:
       config = ppo.PPOConfig(**long)
+  elif agent == "dmp" or agent.startswith("demo_dpg"):
+    from sea_jax.agents import demo_dpg
+    variant = {"dmp": {"demo_phase_steps": 2**31 - 1}, "demo_dpg": {},
+               "demo_dpg_linear": {"variant": "linear"},
+               "demo_dpg_no_demo_phase": {"demo_phase_steps": 0},
+               "demo_dpg_learn_dmp": {"learn_dmp": True}}[agent]
+    config = demo_dpg.DemoDPGConfig(**{**long, **variant})
   elif agent == "sac":
     from sea_jax.agents import sac
     config = sac.SACConfig(**long)
@@ -133,7 +147,8 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 def agent_module(agent: str):
   import importlib
-  name = {"ppo": "ppo", "ppo_brax": "ppo", "sac": "sac", "ddpg": "ddpg", "td3": "ddpg"}[agent]
+  name = {"ppo": "ppo", "ppo_brax": "ppo", "sac": "sac", "ddpg": "ddpg", "td3": "ddpg",
+          "dmp": "demo_dpg"}.get(agent, "demo_dpg" if agent.startswith("demo_dpg") else None)
   return importlib.import_module(f"sea_jax.agents.{name}")
 
 
@@ -391,7 +406,8 @@ def main(argv: Optional[list[str]] = None) -> int:
   parser.add_argument("--cap", type=float, default=300.0, help="time cap per run, s")
   parser.add_argument("--agents", default=",".join(AGENTS),
                       help=f"comma-separated, of {AGENTS + OPTIONAL_AGENTS}")
-  parser.add_argument("--tasks", default=",".join(TASKS), help=f"comma-separated, of {TASKS}")
+  parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
+                      help=f"comma-separated, of {TASKS} (default {','.join(DEFAULT_TASKS)})")
   parser.add_argument("--eval-interval", type=float, default=5.0,
                       help="seconds of training between evaluations")
   parser.add_argument("--backend", default="fused", choices=("fused", "mjx"),
