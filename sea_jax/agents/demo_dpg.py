@@ -135,8 +135,10 @@ class DemoDPGConfig:
   """Step size a_w of the compatible critic's W (linear), or of the critics (deep)."""
   value_learning_rate: float = 3e-3
   """Step size a_v of the baseline V_v (linear variant)."""
-  dmp_learning_rate: float = 1e-3
-  """Step size of the DMP's weights and goal offset (with `learn_dmp`)."""
+  dmp_learning_rate: float = 1e-5
+  """Step size of the DMP's weights and goal offset (with `learn_dmp`). Small: with Adam every
+  step moves the goal offset by up to this many rad (1e-3 drifted it by radians on
+  reach-payload within 1 M env steps)."""
   use_replay: bool = False
   """Linear variant: learn from replay minibatches instead of the latest batch of transitions
   (the deep variant always does)."""
