@@ -422,8 +422,9 @@ def _train_args_class(algo: str) -> type:
   env_flags = _env_flags_class()
   algo_help = (f"Learning algorithm: {', '.join(ALGOS)}; its settings are the --<algo>.* flags "
                f"(`{PROG} train --algo <algo> --help` lists them).")
-  task_help = ("TASK_SPEC task: `reach` (random starts and goals, 5 s) or `seed` (the paper's "
-               "fixed swing-up to upright, 7 s).")
+  task_help = ("TASK_SPEC task: `reach` (random starts and goals, 5 s), `seed` (the paper's "
+               "fixed swing-up to upright, 7 s), `reach-payload` (reach with an unknown load and "
+               "softer springs per episode).")
   config_help = f"Settings of {algo} ({config_cls.__module__}.{config_cls.__name__})."
   algo_type = Literal[tuple(ALGOS)]  # type: ignore[valid-type]
   task_type = Literal[tuple(env_lib.TASKS)]  # type: ignore[valid-type]
@@ -471,10 +472,33 @@ def _args_from_spec(spec: Any, cls: type, resume: str) -> Any:
              resume=resume, **{spec.algo: spec.agent}, **options)
 
 
+def _demo_alias(argv: Sequence[str]) -> list[str]:
+  """`--demo FILE` (or `--demo=FILE`) is `--demo-dpg.demo FILE`, the demonstration learner's
+  one demonstration; it needs `--algo demo-dpg`."""
+  out, i, argv = [], 0, list(argv)
+  while i < len(argv):
+    a = argv[i]
+    if a == "--demo" or a.startswith("--demo="):
+      if _peek(argv, "--algo") != "demo-dpg":
+        raise CliError("--demo names the demonstration of --algo demo-dpg; add --algo demo-dpg")
+      if a == "--demo":
+        if i + 1 >= len(argv):
+          raise CliError("--demo: expected a demonstration file (.npz or .csv)")
+        out += ["--demo-dpg.demo", argv[i + 1]]
+        i += 2
+        continue
+      out += ["--demo-dpg.demo", a.split("=", 1)[1]]
+    else:
+      out.append(a)
+    i += 1
+  return out
+
+
 def cmd_train(argv: Sequence[str], context: _Context) -> int:
   from sea_jax.app import session
 
   prog = f"{PROG} train"
+  argv = _demo_alias(argv)
   resume = _peek(argv, "--resume")
   stored = None
   if resume is not None:
