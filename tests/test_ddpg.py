@@ -24,7 +24,7 @@ import workers  # noqa: E402
 TOL = 1e-6
 """Tolerance of float32 arithmetic checks."""
 
-TINY = dict(actor_hidden_sizes=(32, 32), critic_hidden_sizes=(32, 32), num_eval_envs=16)
+TINY = dict(actor_hidden_sizes=(32, 32), critic_hidden_sizes=(32, 32), eval_episodes=16)
 """Small networks for tests that check plumbing, not learning."""
 
 
@@ -42,7 +42,7 @@ def _run_chunks(trainer: ddpg.Trainer, num_chunks: int, seed: int = 0):
 
 
 @pytest.mark.parametrize("field, value", [
-    ("num_envs", 0), ("tau", 0.0), ("tau", 1.5), ("discount", 1.0),
+    ("num_envs", 0), ("tau", 0.0), ("tau", 1.5), ("discounting", 1.0),
     ("exploration_noise", "pink"), ("batch_size", 2_000_000), ("actor_hidden_sizes", [64]),
 ])
 def test_config_rejects_bad_values_naming_the_field(field, value):
@@ -107,7 +107,7 @@ def test_td_targets_hand_worked():
   #   2*1 + 0.9*1*min(3, 5) = 2 + 2.7 = 4.7
   #   2*1 + 0.9*0*3        = 2            (termination: no bootstrap)
   #   2*-2 + 0.9*1*min(10, 4) = -4 + 3.6 = -0.4
-  y = ddpg.td_targets(reward, discount, next_q, gamma=0.9, reward_scale=2.0)
+  y = ddpg.td_targets(reward, discount, next_q, gamma=0.9, reward_scaling=2.0)
   np.testing.assert_allclose(y, [4.7, 2.0, -0.4], atol=TOL)
   # DDPG (one critic): 1 + 0.9*3 = 3.7; 1 + 0 = 1; -2 + 0.9*10 = 7.
   y = ddpg.td_targets(reward, discount, next_q[:, :1], gamma=0.9)
@@ -199,7 +199,7 @@ def test_critic_bootstraps_through_truncation():
   # = 1.53 on average over the episode's steps (Q at step t: sum_{i<4-t} 0.5^i).
   env = probe_envs.ConstantReward(episode_length=4)
   config = ddpg.DDPGConfig(num_envs=8, steps_per_chunk=300, warmup_steps=0, replay_size=4096,
-                           batch_size=64, discount=0.5, tau=0.05, critic_learning_rate=3e-3,
+                           batch_size=64, discounting=0.5, tau=0.05, critic_learning_rate=3e-3,
                            normalize_observations=False, **TINY)
   trainer = ddpg.make_trainer(config, env)
   _, metrics, _ = _run_chunks(trainer, 2)
@@ -239,7 +239,7 @@ def test_chunk_no_recompile_td3_delay_and_same_seed_same_run():
 POINT_MASS = dict(num_timesteps=24_000, num_envs=16, steps_per_chunk=250, warmup_steps=1000,
                   replay_size=50_000, batch_size=128, actor_hidden_sizes=(64, 64),
                   critic_hidden_sizes=(64, 64), actor_learning_rate=1e-3,
-                  critic_learning_rate=1e-3, num_eval_envs=64, eval_every=6)
+                  critic_learning_rate=1e-3, eval_episodes=64, eval_every=6)
 """A run that learns PointMass in about 1,500 gradient steps."""
 
 
@@ -274,11 +274,11 @@ def test_learns_sea_reach_in_position_mode():
                                          episode_length=100, backend=backend))
   config = ddpg.DDPGConfig(num_timesteps=120_000, num_envs=16, action_repeat=5,
                            steps_per_chunk=500, warmup_steps=640, replay_size=120_000,
-                           batch_size=128, grad_updates_per_step=4, discount=0.95, tau=0.01,
+                           batch_size=128, grad_updates_per_step=4, discounting=0.95, tau=0.01,
                            noise_std=0.2, actor_hidden_sizes=(64, 64),
                            critic_hidden_sizes=(64, 64), actor_learning_rate=1e-3,
-                           critic_learning_rate=1e-3, num_eval_envs=64)
-  trainer = ddpg.make_trainer(config, env)
+                           critic_learning_rate=1e-3, eval_episodes=64)
+  trainer = ddpg.make_trainer(config, env, eval_env=env)  # TASK_SPEC's test on 1 s episodes
   evaluate = jax.jit(trainer.evaluate)
   rng = jax.random.PRNGKey(config.eval_seed)
   state, metrics, _ = _run_chunks(trainer, 3)
@@ -307,7 +307,7 @@ _WORKER = textwrap.dedent("""
     config = ddpg.td3_config(num_timesteps=2 * 20 * 8, num_envs=8, steps_per_chunk=20,
                              warmup_steps=32, replay_size=2048, batch_size=32,
                              actor_hidden_sizes=(32, 32), critic_hidden_sizes=(32, 32),
-                             num_eval_envs=16, eval_every=0)
+                             eval_episodes=16, eval_every=0)
     env = probe_envs.PointMass()
     if len(sys.argv) > 1:
       # Two processes, one device each: the Brax-shaped entry point, as on a cluster.

@@ -48,8 +48,6 @@ Public API:
 from __future__ import annotations
 
 import dataclasses
-import functools
-import time
 import types
 from typing import Any, Callable, Mapping, NamedTuple, Optional
 
@@ -62,6 +60,8 @@ from brax.training.acme import running_statistics
 from flax import struct
 from jax.sharding import PartitionSpec as P
 
+from sea_jax.sim import validate
+from sea_jax.agents import base
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
@@ -74,29 +74,23 @@ NOISE_TYPES = ("ou", "gaussian")
 
 
 @dataclasses.dataclass(frozen=True)
-class DDPGConfig:
-  """Settings of a DDPG or TD3 run, validated on construction.
+class DDPGConfig(base.RunConfig):
+  """Settings of a DDPG or TD3 run, validated on construction (the run settings:
+  `base.RunConfig`, whose defaults are DDPG's).
 
   The defaults are generic (TD3 paper-like, one env step per action); `SEA_SETTINGS` holds the
   overrides that learn the SEA arm's tasks quickly on a 2-core CPU (the `sea-jax` CLI starts
   from them).
 
   Counts of env steps count single-env transitions: one vectorized step of `num_envs` envs is
-  `num_envs` env steps. Sizes that are split across devices (`num_envs`, `batch_size`,
-  `replay_size`, `num_eval_envs`) are global totals and must divide by the number of devices.
+  `num_envs * action_repeat` env steps. Sizes that are split across devices (`num_envs`,
+  `batch_size`, `replay_size`) are global totals and must divide by the number of devices.
   """
 
-  num_timesteps: int = 1_000_000
-  """Env steps to train for (rounded up to whole chunks)."""
-  num_envs: int = 64
-  """Envs stepped in parallel (over all devices)."""
-  episode_length: Optional[int] = None
-  """Time limit of training episodes in env steps, treated as truncation; None: the env's
-  `episode_length`. Evaluation runs the eval env's `episode_length` where it has one."""
   action_repeat: int = 1
   """Env steps each action is held for (the agent acts at the env's rate / action_repeat);
-  the transition's reward is the sum over them. Episode lengths must be multiples of it. The
-  SEA arm needs about 5 (see the module docstring and `SEA_SETTINGS`)."""
+  the transition's reward is the sum over them. Training episode lengths must be multiples of
+  it. The SEA arm needs about 5 (see the module docstring and `SEA_SETTINGS`)."""
   steps_per_chunk: int = 500
   """Agent steps (each `action_repeat` env steps of all envs) per compiled chunk; control
   returns to the host between chunks."""
@@ -112,12 +106,12 @@ class DDPGConfig:
   """Adam step size of the actor."""
   critic_learning_rate: float = 3e-4
   """Adam step size of the critics."""
-  discount: float = 0.99
-  """Discount factor gamma of the return, in [0, 1)."""
+  discounting: float = 0.99
+  """Discount factor gamma per transition (per `action_repeat` env steps), in [0, 1)."""
   tau: float = 0.005
   """Target-network soft-update rate (w' <- tau w + (1 - tau) w'), in (0, 1]; not a DMP time
   constant."""
-  reward_scale: float = 1.0
+  reward_scaling: float = 1.0
   """Factor on rewards in the critic target."""
   exploration_noise: str = "gaussian"
   """Exploration noise added to the actor's action: 'ou' (Ornstein-Uhlenbeck, as the DDPG paper)
@@ -147,65 +141,27 @@ class DDPGConfig:
   """Normalize observations with running mean and std (Welford over all envs and devices)."""
   obs_clip: float = 10.0
   """Normalized observations are clipped to [-obs_clip, obs_clip]."""
-  seed: int = 0
-  """Seed of the run when `train` gets no `rng`: initial parameters, envs, noise, sampling."""
-  num_eval_envs: int = 128
-  """Episodes per evaluation (deterministic policy, one episode per env)."""
-  eval_every: int = 1
-  """Evaluate before training and after every this many chunks, and after the last chunk;
-  0: only after the last."""
-  eval_seed: int = 0
-  """Seed of the evaluation episodes, the same at every evaluation."""
-  stop_success_rate: Optional[float] = None
-  """Stop after the first evaluation whose `eval/episode_success` is >= this; None: never."""
-  num_devices: Optional[int] = None
-  """Devices to train on: None uses all of `jax.devices()` (every process's, under
-  `jax.distributed`); otherwise the first `num_devices` (single process only)."""
 
   def __post_init__(self):
-    def positive_int(name):
-      v = getattr(self, name)
-      if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ValueError(f"{name}: got {v!r}, must be an integer >= 1")
-
-    for name in ("num_timesteps", "num_envs", "action_repeat", "steps_per_chunk", "replay_size",
-                 "batch_size",
-                 "grad_updates_per_step", "policy_delay", "num_eval_envs"):
-      positive_int(name)
-    for name in ("warmup_steps", "eval_every", "seed", "eval_seed"):
-      v = getattr(self, name)
-      if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-        raise ValueError(f"{name}: got {v!r}, must be an integer >= 0")
-    if self.episode_length is not None:
-      positive_int("episode_length")
-    if self.num_devices is not None:
-      positive_int("num_devices")
-    if self.exploration_noise not in NOISE_TYPES:
-      raise ValueError(f"exploration_noise: got {self.exploration_noise!r}, allowed {NOISE_TYPES}")
-    if self.activation not in networks.ACTIVATIONS:
-      raise ValueError(f"activation: got {self.activation!r}, allowed "
-                       f"{tuple(networks.ACTIVATIONS)}")
-    if not 0.0 <= self.discount < 1.0:
-      raise ValueError(f"discount: got {self.discount}, must be in [0, 1)")
-    if not 0.0 < self.tau <= 1.0:
-      raise ValueError(f"tau: got {self.tau}, must be in (0, 1]")
-    for name in ("actor_learning_rate", "critic_learning_rate", "obs_clip"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"{name}: got {getattr(self, name)}, must be > 0")
+    super().__post_init__()
+    for name in ("steps_per_chunk", "replay_size", "batch_size", "grad_updates_per_step",
+                 "policy_delay"):
+      validate.integer(name, getattr(self, name), low=1)
+    validate.integer("warmup_steps", self.warmup_steps, low=0)
+    validate.choice("exploration_noise", self.exploration_noise, NOISE_TYPES)
+    validate.choice("activation", self.activation, tuple(networks.ACTIVATIONS))
+    validate.real("discounting", self.discounting, low=0, high=1, high_open=True)
+    validate.real("tau", self.tau, low=0, high=1, low_open=True)
+    for name in ("actor_learning_rate", "critic_learning_rate", "obs_clip", "reward_scaling"):
+      validate.real(name, getattr(self, name), low=0, low_open=True)
     for name in ("noise_std", "policy_noise", "noise_clip"):
-      if not getattr(self, name) >= 0:
-        raise ValueError(f"{name}: got {getattr(self, name)}, must be >= 0")
-    if not 0.0 <= self.ou_theta <= 1.0:
-      raise ValueError(f"ou_theta: got {self.ou_theta}, must be in [0, 1]")
+      validate.real(name, getattr(self, name), low=0)
+    validate.real("ou_theta", self.ou_theta, low=0, high=1)
     if self.replay_size < self.batch_size:
       raise ValueError(f"replay_size: got {self.replay_size}, must be >= batch_size "
                        f"({self.batch_size})")
     for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
-      v = getattr(self, name)
-      if not isinstance(v, tuple) or not all(isinstance(h, int) and h >= 1 for h in v):
-        raise ValueError(f"{name}: got {v!r}, must be a tuple of integers >= 1")
-    if self.stop_success_rate is not None and not 0.0 <= self.stop_success_rate <= 1.0:
-      raise ValueError(f"stop_success_rate: got {self.stop_success_rate}, must be in [0, 1]")
+      validate.sizes(name, getattr(self, name))
 
   @property
   def env_steps_per_chunk(self) -> int:
@@ -230,9 +186,9 @@ class DDPGConfig:
 
 SEA_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
     num_timesteps=40_000_000, num_envs=128, action_repeat=5, steps_per_chunk=250,
-    warmup_steps=20_000, grad_updates_per_step=2, batch_size=256, discount=0.95, tau=0.01, noise_std=0.2,
-    actor_learning_rate=1e-3, critic_learning_rate=1e-3, actor_hidden_sizes=(128, 128),
-    critic_hidden_sizes=(128, 128)))
+    warmup_steps=20_000, grad_updates_per_step=2, batch_size=256, discounting=0.95, tau=0.01,
+    noise_std=0.2, actor_learning_rate=1e-3, critic_learning_rate=1e-3,
+    actor_hidden_sizes=(128, 128), critic_hidden_sizes=(128, 128)))
 """Overrides that learned TASK_SPEC's tasks on 2 shared CPU cores, `DDPGConfig(**SEA_SETTINGS)`
 (with the env's `backend='fused'`): with `benchmarks/time_to_solve.py` DDPG solved `seed` in
 torque mode after 12 M env steps (109 s) and `reach` in position mode after 6.7 M (69 s); TD3
@@ -360,7 +316,7 @@ def make_networks(config: DDPGConfig, obs_size: int, action_size: int) -> DDPGNe
 
 
 def td_targets(reward: jax.Array, discount: jax.Array, next_q: jax.Array, gamma: float,
-               reward_scale: float = 1.0) -> jax.Array:
+               reward_scaling: float = 1.0) -> jax.Array:
   """Critic targets `y = scale r + gamma d min_i Q'_i(s', a')` (clipped double Q for 2 critics).
 
   Args:
@@ -368,12 +324,12 @@ def td_targets(reward: jax.Array, discount: jax.Array, next_q: jax.Array, gamma:
     discount: `[B]` 0 at termination, 1 otherwise (see `Transition.discount`).
     next_q: `[B, num_critics]` target critics at `(s', a')`.
     gamma: discount factor.
-    reward_scale: factor on the rewards.
+    reward_scaling: factor on the rewards.
 
   Returns:
     `[B]` targets, without gradient.
   """
-  y = reward_scale * reward + gamma * discount * jnp.min(next_q, axis=-1)
+  y = reward_scaling * reward + gamma * discount * jnp.min(next_q, axis=-1)
   return jax.lax.stop_gradient(y)
 
 
@@ -455,47 +411,6 @@ def exploration_noise(config: DDPGConfig, noise: jax.Array, rng: jax.Array
   return noise, noise
 
 
-class Repeated(NamedTuple):
-  """What `repeat_step` returns (leading axis `[num_envs]`)."""
-
-  env_state: EnvState  # after the last of the repeated steps
-  reward: jax.Array  # sum of the rewards of the steps up to and including the first done
-  metrics: dict[str, jax.Array]  # the env's metrics, summed the same way
-  done: jax.Array  # bool: the env's `done` on one of the steps
-  truncation: jax.Array  # bool: that `done` was marked `info['truncation']` (a time limit)
-
-
-def repeat_step(env: Env, env_state: EnvState, action: jax.Array, action_repeat: int) -> Repeated:
-  """Holds `action` for `action_repeat` steps of the vmapped unbatched `env`.
-
-  As Brax's `EpisodeWrapper(action_repeat=...)`, the env keeps being stepped after a `done`
-  inside the repeat; unlike it, rewards and metrics after the first `done` are not counted.
-
-  Args:
-    env: the unbatched Brax env.
-    env_state: `[num_envs]` batched state.
-    action: `[num_envs, action_size]`.
-    action_repeat: steps to hold the action for (static).
-  """
-  def body(carry, _):
-    state, alive, reward, metrics, truncation = carry
-    nstate = jax.vmap(env.step)(state, action)
-    reward = reward + alive * nstate.reward
-    metrics = {k: metrics[k] + alive * v.astype(jnp.float32) for k, v in nstate.metrics.items()}
-    done = (nstate.done > 0).astype(jnp.float32)
-    if "truncation" in nstate.info:  # the env (or a wrapper) marks its time limit, Brax's way
-      truncation = truncation + alive * done * (nstate.info["truncation"] > 0)
-    return (nstate, alive * (1.0 - done), reward, metrics, truncation), None
-
-  zeros = jnp.zeros(action.shape[:1])
-  metrics = {k: zeros for k in env_state.metrics}
-  carry = (env_state, jnp.ones_like(zeros), zeros, metrics, zeros)
-  (nstate, alive, reward, metrics, truncation), _ = jax.lax.scan(
-      body, carry, None, length=action_repeat)
-  return Repeated(env_state=nstate, reward=reward, metrics=metrics, done=alive < 1,
-                  truncation=truncation > 0)
-
-
 class EnvStep(NamedTuple):
   """What `step_envs` returns."""
 
@@ -511,7 +426,7 @@ def step_envs(env: Env, episode_length: int, action_repeat: int, env_state: EnvS
   """Steps a batch of envs, builds the transitions and resets the envs whose episode ended.
 
   `env` is unbatched; this is the one place it is vmapped. The action is held for
-  `action_repeat` env steps (`repeat_step`). The transition keeps the episode's own last
+  `action_repeat` env steps (`base.repeat_step`). The transition keeps the episode's own last
   observation, and `discount = 0` only at termination (a `done` of the env that is not marked
   `info['truncation']`); the time limit `episode_steps + action_repeat >= episode_length`
   truncates. Ended envs get a fresh `env.reset(key)`; the reset is computed only on steps where
@@ -529,7 +444,7 @@ def step_envs(env: Env, episode_length: int, action_repeat: int, env_state: EnvS
   Returns:
     The new states, the transitions, and which episodes ended and how.
   """
-  out = repeat_step(env, env_state, action, action_repeat)
+  out = base.repeat_step(env, env_state, action, action_repeat)
   terminated = out.done & ~out.truncation
   truncated = (out.truncation | (episode_steps + action_repeat >= episode_length)) & ~terminated
   done = terminated | truncated
@@ -565,54 +480,40 @@ Trainer = loop.Trainer
 def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -> Trainer:
   """Builds the pure functions of a DDPG/TD3 run on `env` (see `sea_jax.agents.loop.Trainer`).
 
-  `chunk` runs `steps_per_chunk` agent steps with their gradient steps. `evaluate(state, rng)`
-  runs the deterministic policy on `num_eval_envs` episodes of `eval_env` from `rng`, each
-  action held for `action_repeat` env steps: `eval/episode_reward` (mean return) and
-  `eval/episode_<m>` for each env metric `m` summed over the episode (on the SEA env, whose
-  `success` is set at the last step only, `eval/episode_success` is TASK_SPEC's success rate).
-  Any Brax env works here; TASK_SPEC's own evaluation of a `SeaEnv` policy is
-  `sea_jax.envs.evaluation.evaluate` (what the CLI and the benchmarks run). `evaluate_params` is
-  `evaluate` from host parameters with `config.eval_seed`. `make_policy(params,
-  deterministic=True)` answers every call: trained with `action_repeat > 1`, it may be held for
-  that many steps, or queried on every step (as `sea_jax.envs.evaluation.evaluate` does; on `reach`
-  that scored as well as holding); not deterministic adds Gaussian noise of std `noise_std`.
+  `chunk` runs `steps_per_chunk` agent steps with their gradient steps. The mesh, the
+  evaluation and the host views are `base.build_trainer`'s: on a `SeaEnv`, TASK_SPEC's
+  evaluation (`config.eval_episodes` episodes from `config.eval_seed`, the policy queried at
+  every control step; on `reach` that scored as well as holding each action for
+  `action_repeat` steps); on any other Brax env, `base.generic_evaluation` (each action held
+  for `action_repeat` env steps: `eval/episode_reward` and `eval/episode_<m>` per env metric).
+  `make_policy(params, deterministic=True)` answers every call; not deterministic adds
+  Gaussian noise of std `noise_std`.
 
   Args:
     config: the run's settings.
     env: an unbatched Brax env (`reset(rng) -> State`, `step(state, action) -> State`) with
       actions in [-1, 1]; batching, time limit and auto-reset happen here.
-    eval_env: the env to evaluate on (default `env`).
+    eval_env: the env to evaluate on; default `loop.full_length_env(env)`.
 
   Returns:
     The trainer.
 
   Raises:
-    ValueError: if a size does not divide by the number of devices, or the episode length is
-      unknown.
+    ValueError: if a size does not divide by the number of devices, the replay buffer cannot
+      hold one step of all envs, or the episode length is unknown or not a multiple of
+      `action_repeat`.
   """
-  eval_env = eval_env or env
-  mesh = parallel.make_mesh(config.num_devices)
-  num_devices = mesh.devices.size
-  for name in ("num_envs", "batch_size", "num_eval_envs"):
-    if getattr(config, name) % num_devices:
-      raise ValueError(f"{name}: got {getattr(config, name)}, must be divisible by the "
-                       f"{num_devices} devices")
-  local_envs = config.num_envs // num_devices
-  local_batch = config.batch_size // num_devices
-  local_eval_envs = config.num_eval_envs // num_devices
-  capacity = config.replay_size // num_devices
+  layout = base.make_layout(config, env, eval_env, per_device=("batch_size",))
+  local_envs = layout.local(config.num_envs)
+  local_batch = layout.local(config.batch_size)
+  capacity = layout.local(config.replay_size)
   if capacity < local_envs:
     raise ValueError(f"replay_size: got {config.replay_size}, must hold at least one step of "
                      f"all envs ({config.num_envs})")
-  episode_length = _episode_length(config.episode_length, env, "episode_length")
-  # Evaluation runs the eval env's own episodes (a SeaEnv scores success at its last step); the
-  # config's time limit, if any, is for training.
-  eval_length = _episode_length(None if hasattr(eval_env, "episode_length") else
-                                config.episode_length, eval_env, "episode_length (eval_env)")
-  for length in (episode_length, eval_length):
-    if length % config.action_repeat:
-      raise ValueError(f"action_repeat: got {config.action_repeat}, the episode length "
-                       f"{length} must be a multiple of it")
+  episode_length = layout.episode_length
+  if episode_length % config.action_repeat:
+    raise ValueError(f"action_repeat: got {config.action_repeat}, the episode length "
+                     f"{episode_length} must be a multiple of it")
 
   obs_size, action_size = env.observation_size, env.action_size
   nets = make_networks(config, obs_size, action_size)
@@ -625,15 +526,12 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
       return obs
     return running_statistics.normalize(obs, normalizer, max_abs_value=config.obs_clip)
 
-  def device_rng(rng):
-    return jax.random.fold_in(rng, jax.lax.axis_index(AXIS))
-
   # ---------------------------------------------------------------- init (per device)
   def local_init(rng):
     k_actor, k_critic, k_env, k_run = jax.random.split(rng, 4)
     actor_params = nets.actor.init(k_actor)
     critic_params = nets.critic.init(k_critic)
-    env_state = jax.vmap(env.reset)(jax.random.split(device_rng(k_env), local_envs))
+    env_state = jax.vmap(env.reset)(jax.random.split(base.device_rng(k_env), local_envs))
     zeros_obs = jnp.zeros((obs_size,), jnp.float32)
     example = Transition(obs=zeros_obs, action=jnp.zeros((action_size,), jnp.float32),
                          reward=jnp.zeros(()), discount=jnp.zeros(()), next_obs=zeros_obs)
@@ -651,7 +549,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
 
   # ---------------------------------------------------------------- one gradient step
   def update(ts: TrainState, rng) -> tuple[TrainState, dict[str, jax.Array]]:
-    k_sample, k_smooth = jax.random.split(device_rng(rng))
+    k_sample, k_smooth = jax.random.split(base.device_rng(rng))
     batch = buffer.sample(ts.replay, k_sample, local_batch)
     obs = normalize(batch.obs, ts.normalizer)
     next_obs = normalize(batch.next_obs, ts.normalizer)
@@ -659,8 +557,8 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     next_action = target_actions(nets.actor.apply(ts.target_actor_params, next_obs), k_smooth,
                                  config.smoothing_noise, config.noise_clip)
     next_q = nets.critic.apply(ts.target_critic_params, next_obs, next_action)
-    target = td_targets(batch.reward, batch.discount, next_q, config.discount,
-                        config.reward_scale)
+    target = td_targets(batch.reward, batch.discount, next_q, config.discounting,
+                        config.reward_scaling)
     (c_loss, q), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
         ts.critic_params, nets, obs, batch.action, target)
     c_grads = jax.lax.pmean(c_grads, AXIS)
@@ -704,14 +602,14 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     rng, k_noise, k_random, k_reset, k_learn = jax.random.split(ts.rng, 5)
     obs = ts.env_state.obs
     action = nets.actor.apply(ts.actor_params, normalize(obs, ts.normalizer))
-    noise, eps = exploration_noise(config, ts.noise, device_rng(k_noise))
+    noise, eps = exploration_noise(config, ts.noise, base.device_rng(k_noise))
     action = jnp.clip(action + eps, -1.0, 1.0)
-    random_action = jax.random.uniform(device_rng(k_random), action.shape, minval=-1.0,
+    random_action = jax.random.uniform(base.device_rng(k_random), action.shape, minval=-1.0,
                                        maxval=1.0)
     action = jnp.where(ts.env_steps < config.warmup_steps, random_action, action)
 
     out = step_envs(env, episode_length, config.action_repeat, ts.env_state, ts.episode_steps,
-                    action, device_rng(k_reset))
+                    action, base.device_rng(k_reset))
     ep_metrics = {**{k: v + out.metrics[k] for k, v in ts.episode_metrics.items()
                      if k in out.metrics},
                   "reward": ts.episode_metrics["reward"] + out.transition.reward,
@@ -754,43 +652,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     metrics["train/grad_steps"] = ts.grad_steps
     return ts, metrics
 
-  # ---------------------------------------------------------------- evaluation
-  def local_evaluate(params: PolicyParams, rng) -> dict[str, jax.Array]:
-    state = jax.vmap(eval_env.reset)(jax.random.split(device_rng(rng), local_eval_envs))
-
-    def body(carry, _):
-      state, active, sums = carry
-      action = nets.actor.apply(params.actor, normalize(state.obs, params.normalizer))
-      out = repeat_step(eval_env, state, action, config.action_repeat)
-      values = {**out.metrics, "reward": out.reward}
-      sums = {k: sums[k] + values[k] * active for k in sums}
-      # Like Brax's EvalWrapper: an episode counts up to its first `done`, then is frozen.
-      active = active * (1.0 - out.done)
-      return (out.env_state, active, sums), None
-
-    sums = {k: jnp.zeros((local_eval_envs,)) for k in {**state.metrics, "reward": 0}}
-    active = jnp.ones((local_eval_envs,))
-    (_, _, sums), _ = jax.lax.scan(body, (state, active, sums), None,
-                                   length=eval_length // config.action_repeat)
-    return {f"eval/episode_{k}": jax.lax.psum(jnp.sum(v), AXIS) / config.num_eval_envs
-            for k, v in sums.items()}
-
-  # ---------------------------------------------------------------- global (mesh) views
-  # check_vma=False: MJX's own scans start from per-device-invariant carries, which the check
-  # rejects. Replicated outputs are equal on every device by construction instead (`pmean` of
-  # the gradients, `psum` in the normalizer), which the multi-device tests check.
-  specs = _state_specs()
-  shard_map = functools.partial(jax.shard_map, mesh=mesh, check_vma=False)
-  init = shard_map(local_init, in_specs=P(), out_specs=specs)
-  chunk = shard_map(local_chunk, in_specs=(specs,), out_specs=(specs, P()))
-  evaluate_policy = shard_map(local_evaluate, in_specs=(P(), P()), out_specs=P())
-
-  def evaluate(ts: TrainState, rng) -> dict[str, jax.Array]:
-    return evaluate_policy(PolicyParams(normalizer=ts.normalizer, actor=ts.actor_params), rng)
-
-  def evaluate_params(params: PolicyParams) -> dict[str, jax.Array]:
-    return evaluate_policy(params, jax.random.PRNGKey(config.eval_seed))
-
+  # ---------------------------------------------------------------- policy
   def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
     def policy(obs, rng=None):
       action = nets.actor.apply(params.actor, normalize(obs, params.normalizer))
@@ -800,30 +662,15 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
       return action, {}
     return policy
 
-  def policy_params(ts: TrainState) -> PolicyParams:
-    return parallel.to_host(PolicyParams(normalizer=ts.normalizer, actor=ts.actor_params))
-
-  def env_steps(ts: TrainState) -> int:
-    return int(parallel.to_host(ts.env_steps))
-
-  return Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=make_policy,
-                 policy_params=policy_params, evaluate_params=evaluate_params,
-                 env_steps=env_steps, mesh=mesh, config=config)
+  return base.build_trainer(config, layout, base.Agent(
+      init=local_init, chunk=local_chunk, state_specs=_state_specs(), make_policy=make_policy,
+      policy_params=lambda ts: PolicyParams(normalizer=ts.normalizer, actor=ts.actor_params),
+      steps=lambda ts: ts.env_steps, env_steps_per_step=1))
 
 
 def _zero_episode_metrics(env_state: EnvState) -> dict[str, jax.Array]:
   zeros = jnp.zeros(env_state.reward.shape)
   return {k: zeros for k in (*env_state.metrics, "reward", "length")}
-
-
-def _episode_length(value: Optional[int], env: Env, name: str) -> int:
-  if value is not None:
-    return value
-  length = getattr(env, "episode_length", None)
-  if isinstance(length, int) and length >= 1:
-    return length
-  raise ValueError(f"{name}: got None and the env has no integer `episode_length`; set "
-                   "DDPGConfig.episode_length")
 
 
 # --------------------------------------------------------------------------------------------
@@ -833,33 +680,9 @@ def _episode_length(value: Optional[int], env: Env, name: str) -> int:
 ProgressFn = loop.ProgressFn
 
 
-def train(
-    config: DDPGConfig,
-    env: Env,
-    rng: Optional[jax.Array] = None,
-    progress_fn: Optional[ProgressFn] = None,
-    eval_env: Optional[Env] = None,
-) -> tuple[Callable[..., Policy], PolicyParams, dict[str, float]]:
-  """Trains DDPG or TD3 (`config.td3`) on `env`, Brax's way.
-
-  Not pure: runs chunks on the devices and calls `progress_fn` on the host between them.
-
-  Args:
-    config: the run's settings.
-    env: an unbatched Brax env (see `make_trainer`).
-    rng: `[2]` key of the run; default `jax.random.PRNGKey(config.seed)`. The same key gives
-      bitwise the same run on the same devices.
-    progress_fn: `progress_fn(env_steps, metrics)` after every chunk, and at step 0 with the
-      untrained policy's evaluation if `eval_every > 0`; metrics are floats: `train/...` every
-      chunk, `eval/...` after evaluations, `walltime` (s since the start of `train`).
-    eval_env: env to evaluate on (default `env`).
-
-  Returns:
-    `(make_policy, params, metrics)`: `make_policy(params, deterministic=True)` builds the
-    policy, `params` (`PolicyParams`, numpy) the trained actor and normalizer, `metrics` those
-    of the last chunk and last evaluation.
-  """
-  start = time.monotonic()
-  trainer = make_trainer(config, env, eval_env)
-  state, metrics = loop.run_chunks(trainer, rng, progress_fn, start)
-  return trainer.make_policy, trainer.policy_params(state), metrics
+def train(config: DDPGConfig, env: Env, rng: Optional[jax.Array] = None,
+          progress_fn: Optional[ProgressFn] = None, eval_env: Optional[Env] = None
+          ) -> tuple[Callable[..., Policy], PolicyParams, dict[str, float]]:
+  """Trains DDPG or TD3 (`config.td3`) on `env` (`base.train` over `make_trainer`); `params` are
+  the trained actor and normalizer (`PolicyParams`, numpy)."""
+  return base.train(make_trainer, config, env, rng, progress_fn, eval_env)

@@ -37,9 +37,10 @@ key and counters are replicated and stay identical because gradients are average
 replicated parameter would already be summed over devices, and Brax's `pmean` would then see a
 sum instead of a mean).
 
-Evaluation is TASK_SPEC's: `sea_jax.envs.evaluation.evaluate`, the deterministic policy on 256 full
-episodes of the task from the fixed evaluation seed, on the task's full-length env even where
-training uses shorter episodes.
+Evaluation is TASK_SPEC's (`sea_jax.agents.base.build_trainer`):
+`sea_jax.envs.evaluation.evaluate`, the deterministic policy on 256 full episodes of the task from
+the fixed evaluation seed, on the task's full-length env even where training uses shorter
+episodes.
 
 Public API:
   `PPOConfig`: settings, with defaults tuned for the SEA tasks.
@@ -71,8 +72,9 @@ from brax.training.agents.ppo import optimizer as ppo_optimizer
 from flax import struct
 from jax.sharding import PartitionSpec as P
 
-from sea_jax.envs import evaluation
 from sea_jax.envs import wrappers
+from sea_jax.sim import validate
+from sea_jax.agents import base
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
@@ -84,8 +86,8 @@ LR_SCHEDULES = ("none", "adaptive_kl")
 
 
 @dataclasses.dataclass(frozen=True)
-class PPOConfig:
-  """Settings of a PPO run, validated on construction.
+class PPOConfig(base.RunConfig):
+  """Settings of a PPO run, validated on construction (the run settings: `base.RunConfig`).
 
   The defaults are tuned for `reach` in position mode (see `benchmarks/time_to_solve.py`). An
   action is a link-angle reference, and the arm answers it over a few hundred milliseconds: at
@@ -103,19 +105,14 @@ class PPOConfig:
   """
 
   num_timesteps: int = 20_000_000
-  """Env steps to train for (rounded up to whole chunks); `train` may stop earlier, see
-  `stop_success_rate`."""
   num_envs: int = 512
   """Envs stepped in parallel (over all devices); one iteration's batch is `[num_envs,
   unroll_length]`."""
-  episode_length: Optional[int] = None
-  """Training time limit in env steps, marked as truncation; None: the env's `episode_length`.
-  To train on shorter episodes pass a `SeaEnv(EnvConfig(episode_length=...))`: evaluation still
-  uses the task's full episodes."""
   action_repeat: int = 20
   """Control steps each action is held for (Brax's `EpisodeWrapper`); the policy decides every
   `action_repeat` control steps in training. (Evaluated, it is a state feedback called at
   every control step.)"""
+  eval_every: int = 2
   unroll_length: int = 8
   """Decisions per env per iteration; GAE runs over these and bootstraps from the last."""
   num_minibatches: int = 8
@@ -167,68 +164,28 @@ class PPOConfig:
   short, as a truncation), so that the envs' episodes end at different times: otherwise all
   envs reset together and a rollout holds one phase of the episode at a time (all reaching,
   or all holding still)."""
-  seed: int = 0
-  """Seed of the run when `train` gets no `rng`: initial parameters, envs, sampling."""
-  eval_every: int = 2
-  """Evaluate after every this many chunks and after the last one; 0: only after the last."""
-  eval_episodes: int = evaluation.EVAL_EPISODES
-  """Episodes per evaluation (TASK_SPEC: 256)."""
-  eval_seed: int = evaluation.EVAL_SEED
-  """Seed of the evaluation episodes (TASK_SPEC's fixed seed), the same at every evaluation."""
-  stop_success_rate: Optional[float] = None
-  """`train` stops after the first evaluation with a success rate >= this (TASK_SPEC's solve
-  criterion is 0.9); None: never."""
-  num_devices: Optional[int] = None
-  """Devices to train on: None uses all of `jax.devices()` (every process's, under
-  `jax.distributed`); otherwise the first `num_devices` (single process only)."""
 
   def __post_init__(self):
-    def integer(name, low):
-      v = getattr(self, name)
-      if not isinstance(v, int) or isinstance(v, bool) or v < low:
-        raise ValueError(f"{name}: got {v!r}, must be an integer >= {low}")
-
-    for name in ("num_timesteps", "num_envs", "action_repeat", "unroll_length",
-                 "num_minibatches", "num_updates_per_batch", "iterations_per_chunk",
-                 "eval_episodes"):
-      integer(name, 1)
-    for name in ("seed", "eval_seed", "eval_every"):
-      integer(name, 0)
-    for name in ("episode_length", "num_devices"):
-      if getattr(self, name) is not None:
-        integer(name, 1)
+    super().__post_init__()
+    for name in ("unroll_length", "num_minibatches", "num_updates_per_batch",
+                 "iterations_per_chunk"):
+      validate.integer(name, getattr(self, name), low=1)
     if self.num_envs % self.num_minibatches:
       raise ValueError(f"num_envs: got {self.num_envs}, must be divisible by num_minibatches "
                        f"({self.num_minibatches})")
-    for name in ("learning_rate", "clipping_epsilon", "init_noise_std", "reward_scaling"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"{name}: got {getattr(self, name)}, must be > 0")
+    for name in ("learning_rate", "clipping_epsilon", "init_noise_std", "reward_scaling",
+                 "desired_kl"):
+      validate.real(name, getattr(self, name), low=0, low_open=True)
     for name in ("entropy_cost", "vf_loss_coefficient"):
-      if not getattr(self, name) >= 0:
-        raise ValueError(f"{name}: got {getattr(self, name)}, must be >= 0")
-    if self.max_grad_norm is not None and not self.max_grad_norm > 0:
-      raise ValueError(f"max_grad_norm: got {self.max_grad_norm}, must be None or > 0")
-    if not 0.0 <= self.discounting < 1.0:
-      raise ValueError(f"discounting: got {self.discounting}, must be in [0, 1)")
-    if not 0.0 <= self.gae_lambda <= 1.0:
-      raise ValueError(f"gae_lambda: got {self.gae_lambda}, must be in [0, 1]")
-    if self.activation not in networks.ACTIVATIONS:
-      raise ValueError(f"activation: got {self.activation!r}, allowed "
-                       f"{tuple(networks.ACTIVATIONS)}")
-    if self.learning_rate_schedule not in LR_SCHEDULES:
-      raise ValueError(f"learning_rate_schedule: got {self.learning_rate_schedule!r}, allowed "
-                       f"{LR_SCHEDULES}")
-    if not self.desired_kl > 0:
-      raise ValueError(f"desired_kl: got {self.desired_kl}, must be > 0")
-    if self.distribution not in DISTRIBUTIONS:
-      raise ValueError(f"distribution: got {self.distribution!r}, allowed {DISTRIBUTIONS}")
+      validate.real(name, getattr(self, name), low=0)
+    validate.real("max_grad_norm", self.max_grad_norm, low=0, low_open=True, optional=True)
+    validate.real("discounting", self.discounting, low=0, high=1, high_open=True)
+    validate.real("gae_lambda", self.gae_lambda, low=0, high=1)
+    validate.choice("activation", self.activation, tuple(networks.ACTIVATIONS))
+    validate.choice("learning_rate_schedule", self.learning_rate_schedule, LR_SCHEDULES)
+    validate.choice("distribution", self.distribution, DISTRIBUTIONS)
     for name in ("policy_hidden_sizes", "value_hidden_sizes"):
-      v = getattr(self, name)
-      if not isinstance(v, tuple) or not all(
-          isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in v):
-        raise ValueError(f"{name}: got {v!r}, must be a tuple of integers >= 1")
-    if self.stop_success_rate is not None and not 0.0 <= self.stop_success_rate <= 1.0:
-      raise ValueError(f"stop_success_rate: got {self.stop_success_rate}, must be in [0, 1]")
+      validate.sizes(name, getattr(self, name))
 
   @property
   def env_steps_per_iteration(self) -> int:
@@ -356,16 +313,15 @@ Trainer = loop.Trainer
 def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) -> Trainer:
   """Builds the pure functions of a PPO run on `env` (see `sea_jax.agents.loop.Trainer`).
 
-  `chunk` runs `iterations_per_chunk` training iterations; `evaluate` and `evaluate_params` are
-  TASK_SPEC's evaluation (`loop.evaluation_metrics`) on `config.eval_episodes` episodes from
-  `config.eval_seed` (so `evaluate` ignores its `rng`); `make_policy` is Brax's inference
-  function.
+  `chunk` runs `iterations_per_chunk` training iterations; `make_policy` is Brax's inference
+  function. The mesh, the evaluation (TASK_SPEC's on a `SeaEnv`: `config.eval_episodes`
+  episodes from `config.eval_seed`) and the host views are `base.build_trainer`'s.
 
   Args:
     config: the run's settings.
     env: an unbatched Brax env with actions in [-1, 1] (a `SeaEnv`); batching, time limit and
       auto-reset happen here.
-    eval_env: the `SeaEnv` to evaluate on; default `loop.full_length_env(env)`.
+    eval_env: the env to evaluate on; default `loop.full_length_env(env)`.
 
   Returns:
     The trainer.
@@ -374,17 +330,13 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     ValueError: a size does not divide by the number of devices, or the episode length is
       unknown.
   """
-  eval_env = eval_env or loop.full_length_env(env)
-  mesh = parallel.make_mesh(config.num_devices)
-  num_devices = mesh.devices.size
-  if config.num_envs % (num_devices * config.num_minibatches):
-    raise ValueError(f"num_envs: got {config.num_envs}, must be divisible by the {num_devices} "
-                     f"devices times num_minibatches ({config.num_minibatches})")
-  local_envs = config.num_envs // num_devices
-  episode_length = config.episode_length or getattr(env, "episode_length", None)
-  if not isinstance(episode_length, int) or episode_length < 1:
-    raise ValueError("episode_length: got None and the env has no integer `episode_length`; "
-                     "set PPOConfig.episode_length")
+  layout = base.make_layout(config, env, eval_env)
+  if config.num_envs % (layout.num_devices * config.num_minibatches):
+    raise ValueError(f"num_envs: got {config.num_envs}, must be divisible by the "
+                     f"{layout.num_devices} devices times num_minibatches "
+                     f"({config.num_minibatches})")
+  local_envs = layout.local(config.num_envs)
+  episode_length = layout.episode_length
 
   train_env = wrappers.wrap_for_training(env, episode_length=episode_length,
                                          action_repeat=config.action_repeat)
@@ -400,21 +352,18 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
   loss_and_pgrad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
   adaptive_kl = config.learning_rate_schedule == "adaptive_kl"
 
-  def device_rng(rng):
-    return jax.random.fold_in(rng, jax.lax.axis_index(AXIS))
-
   # ---------------------------------------------------------------- init (per device)
   def local_init(rng):
     k_policy, k_value, k_env, k_stagger, k_run = jax.random.split(rng, 5)
     params = ppo_losses.PPONetworkParams(policy=nets.policy_network.init(k_policy),
                                          value=nets.value_network.init(k_value))
-    env_state = train_env.reset(jax.random.split(device_rng(k_env), local_envs))
+    env_state = train_env.reset(jax.random.split(base.device_rng(k_env), local_envs))
     if config.stagger_episodes:
-      env_state = stagger(env_state, device_rng(k_stagger), episode_length, config.action_repeat)
+      env_state = stagger(env_state, base.device_rng(k_stagger), episode_length,
+                          config.action_repeat)
     normalizer = running_statistics.init_state(jnp.zeros((env.observation_size,), jnp.float32))
-    state = TrainState(params=params, opt_state=optimizer.init(params), normalizer=normalizer,
-                       env_state=env_state, rng=k_run, iterations=jnp.zeros((), jnp.int32))
-    return parallel.strip_weak_types(state)
+    return TrainState(params=params, opt_state=optimizer.init(params), normalizer=normalizer,
+                      env_state=env_state, rng=k_run, iterations=jnp.zeros((), jnp.int32))
 
   # ---------------------------------------------------------------- one SGD pass
   def sgd_pass(carry, rng, data, normalizer):
@@ -444,7 +393,7 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     rng, k_unroll, k_sgd = jax.random.split(ts.rng, 3)
     policy = inference_fn((ts.normalizer, ts.params.policy), deterministic=False)
     env_state, data = acting.generate_unroll(
-        train_env, ts.env_state, policy, device_rng(k_unroll), config.unroll_length,
+        train_env, ts.env_state, policy, base.device_rng(k_unroll), config.unroll_length,
         extra_fields=("truncation", "episode_metrics", "episode_done"))
     data = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), data)  # [T, B, ...] -> [B, T, ...]
 
@@ -456,7 +405,7 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     # As Brax: the statistics are updated before the SGD passes, except under the adaptive KL
     # schedule, where the rollout's action distributions must stay those of the old statistics.
     normalizer = ts.normalizer if adaptive_kl else update_normalizer(ts.normalizer)
-    keys = jax.random.split(device_rng(k_sgd), config.num_updates_per_batch)
+    keys = jax.random.split(base.device_rng(k_sgd), config.num_updates_per_batch)
     (opt_state, params), loss_metrics = jax.lax.scan(
         functools.partial(sgd_pass, data=data, normalizer=normalizer),
         (ts.opt_state, ts.params), keys)
@@ -478,35 +427,19 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     metrics.update({f"train/{k}": jax.lax.pmean(jnp.mean(v), AXIS)
                     for k, v in m["loss"].items()})
     metrics["train/iterations"] = ts.iterations
-    return parallel.strip_weak_types(ts), metrics
+    return ts, metrics
 
-  # ---------------------------------------------------------------- evaluation
+  # ---------------------------------------------------------------- policy
   def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
     return inference_fn((params[0], params[1]), deterministic=deterministic)
 
-  evaluate_params = loop.task_spec_evaluation(eval_env, make_policy, config.eval_episodes,
-                                              config.eval_seed)
-
-  def evaluate(ts: TrainState, rng: Optional[jax.Array] = None) -> dict[str, jax.Array]:
-    del rng  # TASK_SPEC's episodes come from config.eval_seed
-    return evaluate_params(PolicyParams(ts.normalizer, ts.params.policy, ts.params.value))
-
-  # ---------------------------------------------------------------- global (mesh) views
-  specs = _state_specs()
-  # check_vma=False: pmap semantics, as Brax's code expects (see the module docstring).
-  init = jax.shard_map(local_init, mesh=mesh, in_specs=P(), out_specs=specs, check_vma=False)
-  chunk = jax.shard_map(local_chunk, mesh=mesh, in_specs=(specs,), out_specs=(specs, P()),
-                        check_vma=False)
-
   def policy_params(ts: TrainState) -> PolicyParams:
-    return parallel.to_host(PolicyParams(ts.normalizer, ts.params.policy, ts.params.value))
+    return PolicyParams(ts.normalizer, ts.params.policy, ts.params.value)
 
-  def env_steps(ts: TrainState) -> int:
-    return int(parallel.to_host(ts.iterations)) * config.env_steps_per_iteration
-
-  return Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=make_policy,
-                 policy_params=policy_params, evaluate_params=evaluate_params,
-                 env_steps=env_steps, mesh=mesh, config=config)
+  return base.build_trainer(config, layout, base.Agent(
+      init=local_init, chunk=local_chunk, state_specs=_state_specs(), make_policy=make_policy,
+      policy_params=policy_params, steps=lambda ts: ts.iterations,
+      env_steps_per_step=config.env_steps_per_iteration))
 
 
 # --------------------------------------------------------------------------------------------
@@ -516,35 +449,12 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
 ProgressFn = loop.ProgressFn
 
 
-def train(
-    config: PPOConfig,
-    env: Env,
-    rng: Optional[jax.Array] = None,
-    progress_fn: Optional[ProgressFn] = None,
-    eval_env: Optional[Env] = None,
-) -> tuple[Callable[..., Policy], PolicyParams, dict[str, float]]:
-  """Trains PPO on `env` with this module's chunked loop, Brax's way.
-
-  Not pure: runs chunks on the devices and calls `progress_fn` on the host between them.
-
-  Args:
-    config: the run's settings.
-    env: an unbatched Brax env, usually a `SeaEnv` (see `make_trainer`).
-    rng: `[2]` key of the run; default `jax.random.PRNGKey(config.seed)`. The same key gives
-      bitwise the same run on the same devices.
-    progress_fn: `progress_fn(env_steps, metrics)` at step 0 and after every chunk
-      (see `sea_jax.agents.loop.run_chunks`).
-    eval_env: the `SeaEnv` to evaluate on (default: `env` at the task's full episode length).
-
-  Returns:
-    `(make_policy, params, metrics)`: `make_policy(params, deterministic=True)` builds Brax's
-    inference function, `params` (`PolicyParams`, numpy: Brax's `(normalizer, policy, value)`)
-    the trained networks, `metrics` those of the last chunk and last evaluation.
-  """
-  start = time.monotonic()
-  trainer = make_trainer(config, env, eval_env)
-  state, metrics = loop.run_chunks(trainer, rng, progress_fn, start)
-  return trainer.make_policy, trainer.policy_params(state), metrics
+def train(config: PPOConfig, env: Env, rng: Optional[jax.Array] = None,
+          progress_fn: Optional[ProgressFn] = None, eval_env: Optional[Env] = None
+          ) -> tuple[Callable[..., Policy], PolicyParams, dict[str, float]]:
+  """Trains PPO on `env` with this module's chunked loop (`base.train` over `make_trainer`);
+  `params` are Brax's `(normalizer, policy, value)` (`PolicyParams`, numpy)."""
+  return base.train(make_trainer, config, env, rng, progress_fn, eval_env)
 
 
 def brax_kwargs(config: PPOConfig) -> dict[str, Any]:

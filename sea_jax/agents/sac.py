@@ -26,7 +26,8 @@ critic loss masks the truncated transition, whose next observation is the reset 
 Data parallel as `sea_jax.agents.ppo` (`sea_jax.agents.parallel`: a global `TrainState` on a
 1-D device mesh, `shard_map` with Brax's pmap semantics): envs and replay buffers are sharded,
 the rest replicated.
-Evaluation is TASK_SPEC's (`sea_jax.envs.evaluation.evaluate` on the full-length task env).
+Evaluation is TASK_SPEC's (`sea_jax.envs.evaluation.evaluate` on the full-length task env,
+`sea_jax.agents.base.build_trainer`).
 
 Public API:
   `SACConfig`: settings.
@@ -39,7 +40,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
@@ -56,8 +56,9 @@ from brax.training.agents.sac import networks as sac_networks
 from flax import struct
 from jax.sharding import PartitionSpec as P
 
-from sea_jax.envs import evaluation
 from sea_jax.envs import wrappers
+from sea_jax.sim import validate
+from sea_jax.agents import base
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
@@ -85,14 +86,14 @@ def default_target_entropy(env: Env) -> float:
 
 
 @dataclasses.dataclass(frozen=True)
-class SACConfig:
-  """Settings of a SAC run, validated on construction.
+class SACConfig(base.RunConfig):
+  """Settings of a SAC run, validated on construction (the run settings: `base.RunConfig`).
 
   The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in 77 s, 4.8 M
   env steps, 100% success, with `benchmarks/time_to_solve.py`) and `seed` in torque mode (171 s).
-  They are DDPG's `SEA_SETTINGS` where the two share a meaning: each action is held for 5 control steps (`action_repeat=5`, 20 Hz
-  decisions), 128 envs, 2 gradient steps per vectorized step (one per 320 env steps), a discount
-  of 0.95 per transition (about a second), step size 1e-3, 128-unit networks, and the SAC paper's
+  They are DDPG's `SEA_SETTINGS` where the two share a meaning: each action is held for 5
+  control steps (`action_repeat=5`, 20 Hz decisions), 128 envs, 2 gradient steps per vectorized
+  step (one per 320 env steps), a discount of 0.95 per transition (about a second), step size 1e-3, 128-unit networks, and the SAC paper's
   target entropy `-action_size` (Brax's `-0.5 * action_size` keeps the policy too wide for the
   success test's 0.05 rad). The previous defaults (64 envs, `action_repeat=10`, 8 gradient steps
   per vectorized step, Brax's target entropy) reached about 60% on `reach` in 5 minutes. In
@@ -104,15 +105,11 @@ class SACConfig:
   """
 
   num_timesteps: int = 20_000_000
-  """Env steps to train for (rounded up to whole chunks); `train` may stop earlier, see
-  `stop_success_rate`."""
   num_envs: int = 128
-  """Envs stepped in parallel (over all devices)."""
-  episode_length: Optional[int] = None
-  """Training time limit in env steps, marked as truncation; None: the env's `episode_length`."""
   action_repeat: int = 5
   """Control steps each action is held for (Brax's `EpisodeWrapper`): a transition spans 0.05 s,
   long enough for a link-angle reference to show in the return (see `sea_jax.agents.ppo`)."""
+  eval_every: int = 4
   steps_per_chunk: int = 100
   """Vectorized env steps per compiled chunk; control returns to the host between chunks."""
   grad_updates_per_step: int = 2
@@ -143,54 +140,23 @@ class SACConfig:
   """Hidden layer widths of the policy and of each of the two critics."""
   activation: str = "relu"
   """Hidden activation: relu, elu, swish or tanh."""
-  seed: int = 0
-  """Seed of the run when `train` gets no `rng`: initial parameters, envs, sampling."""
-  eval_every: int = 4
-  """Evaluate after every this many chunks and after the last one; 0: only after the last."""
-  eval_episodes: int = evaluation.EVAL_EPISODES
-  """Episodes per evaluation (TASK_SPEC: 256)."""
-  eval_seed: int = evaluation.EVAL_SEED
-  """Seed of the evaluation episodes (TASK_SPEC's fixed seed), the same at every evaluation."""
-  stop_success_rate: Optional[float] = None
-  """`train` stops after the first evaluation with a success rate >= this; None: never."""
-  num_devices: Optional[int] = None
-  """Devices to train on: None uses all of `jax.devices()` (every process's, under
-  `jax.distributed`); otherwise the first `num_devices` (single process only)."""
 
   def __post_init__(self):
-    def integer(name, low):
-      v = getattr(self, name)
-      if not isinstance(v, int) or isinstance(v, bool) or v < low:
-        raise ValueError(f"{name}: got {v!r}, must be an integer >= {low}")
-
-    for name in ("num_timesteps", "num_envs", "action_repeat", "steps_per_chunk",
-                 "grad_updates_per_step", "batch_size", "replay_size", "eval_episodes"):
-      integer(name, 1)
-    for name in ("min_replay_size", "seed", "eval_seed", "eval_every"):
-      integer(name, 0)
-    for name in ("episode_length", "num_devices"):
-      if getattr(self, name) is not None:
-        integer(name, 1)
+    super().__post_init__()
+    for name in ("steps_per_chunk", "grad_updates_per_step", "batch_size", "replay_size"):
+      validate.integer(name, getattr(self, name), low=1)
+    validate.integer("min_replay_size", self.min_replay_size, low=0)
     for name in ("learning_rate", "alpha_learning_rate", "reward_scaling"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"{name}: got {getattr(self, name)}, must be > 0")
-    if not 0.0 <= self.discounting < 1.0:
-      raise ValueError(f"discounting: got {self.discounting}, must be in [0, 1)")
-    if not 0.0 < self.tau <= 1.0:
-      raise ValueError(f"tau: got {self.tau}, must be in (0, 1]")
+      validate.real(name, getattr(self, name), low=0, low_open=True)
+    validate.real("discounting", self.discounting, low=0, high=1, high_open=True)
+    validate.real("tau", self.tau, low=0, high=1, low_open=True)
+    validate.real("target_entropy", self.target_entropy, optional=True)
     if self.replay_size < max(self.batch_size, self.num_envs, self.min_replay_size):
       raise ValueError(f"replay_size: got {self.replay_size}, must be >= batch_size, num_envs "
                        f"and min_replay_size ({self.batch_size}, {self.num_envs}, "
                        f"{self.min_replay_size})")
-    if self.activation not in networks.ACTIVATIONS:
-      raise ValueError(f"activation: got {self.activation!r}, allowed "
-                       f"{tuple(networks.ACTIVATIONS)}")
-    v = self.hidden_sizes
-    if not isinstance(v, tuple) or not all(
-        isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in v):
-      raise ValueError(f"hidden_sizes: got {v!r}, must be a tuple of integers >= 1")
-    if self.stop_success_rate is not None and not 0.0 <= self.stop_success_rate <= 1.0:
-      raise ValueError(f"stop_success_rate: got {self.stop_success_rate}, must be in [0, 1]")
+    validate.choice("activation", self.activation, tuple(networks.ACTIVATIONS))
+    validate.sizes("hidden_sizes", self.hidden_sizes)
 
   @property
   def env_steps_per_step(self) -> int:
@@ -282,15 +248,15 @@ Trainer = loop.Trainer
 def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) -> Trainer:
   """Builds the pure functions of a SAC run on `env` (see `sea_jax.agents.loop.Trainer`).
 
-  `chunk` runs `steps_per_chunk` env steps with their gradient steps; `evaluate` and
-  `evaluate_params` are TASK_SPEC's evaluation (`loop.evaluation_metrics`) on
-  `config.eval_episodes` episodes from `config.eval_seed` (`evaluate` ignores its `rng`);
-  `make_policy` is Brax's inference function.
+  `chunk` runs `steps_per_chunk` env steps with their gradient steps; `make_policy` is Brax's
+  inference function. The mesh, the evaluation (TASK_SPEC's on a `SeaEnv`:
+  `config.eval_episodes` episodes from `config.eval_seed`) and the host views are
+  `base.build_trainer`'s.
 
   Args:
     config: the run's settings.
     env: an unbatched Brax env with actions in [-1, 1] (a `SeaEnv`).
-    eval_env: the `SeaEnv` to evaluate on; default `loop.full_length_env(env)`.
+    eval_env: the env to evaluate on; default `loop.full_length_env(env)`.
 
   Returns:
     The trainer.
@@ -299,26 +265,18 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
     ValueError: a size does not divide by the number of devices, or the episode length is
       unknown.
   """
-  eval_env = eval_env or loop.full_length_env(env)
-  mesh = parallel.make_mesh(config.num_devices)
-  num_devices = mesh.devices.size
-  for name in ("num_envs", "batch_size", "replay_size"):
-    if getattr(config, name) % num_devices:
-      raise ValueError(f"{name}: got {getattr(config, name)}, must be divisible by the "
-                       f"{num_devices} devices")
-  local_envs = config.num_envs // num_devices
-  local_batch = config.batch_size // num_devices
-  episode_length = config.episode_length or getattr(env, "episode_length", None)
-  if not isinstance(episode_length, int) or episode_length < 1:
-    raise ValueError("episode_length: got None and the env has no integer `episode_length`; "
-                     "set SACConfig.episode_length")
+  layout = base.make_layout(config, env, eval_env, per_device=("batch_size", "replay_size"))
+  num_devices = layout.num_devices
+  local_envs = layout.local(config.num_envs)
+  local_batch = layout.local(config.batch_size)
+  episode_length = layout.episode_length
 
   train_env = wrappers.wrap_for_training(env, episode_length=episode_length,
                                          action_repeat=config.action_repeat)
   obs_size, action_size = env.observation_size, env.action_size
   nets = make_networks(config, obs_size, action_size)
   inference_fn = sac_networks.make_inference_fn(nets)
-  buffer = replay.make_ring_buffer(config.replay_size // num_devices)
+  buffer = replay.make_ring_buffer(layout.local(config.replay_size))
   policy_opt = optax.adam(config.learning_rate)
   q_opt = optax.adam(config.learning_rate)
   alpha_opt = optax.adam(config.alpha_learning_rate)
@@ -332,9 +290,6 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
   alpha_update = gradients.gradient_update_fn(alpha_loss, alpha_opt, pmap_axis_name=AXIS)
   critic_update = gradients.gradient_update_fn(critic_loss, q_opt, pmap_axis_name=AXIS)
   actor_update = gradients.gradient_update_fn(actor_loss, policy_opt, pmap_axis_name=AXIS)
-
-  def device_rng(rng):
-    return jax.random.fold_in(rng, jax.lax.axis_index(AXIS))
 
   # ---------------------------------------------------------------- init (per device)
   def local_init(rng):
@@ -352,13 +307,13 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
         log_alpha=log_alpha, policy_opt_state=policy_opt.init(policy_params),
         q_opt_state=q_opt.init(q_params), alpha_opt_state=alpha_opt.init(log_alpha),
         normalizer=running_statistics.init_state(zeros_obs), replay=buffer.init(example),
-        env_state=train_env.reset(jax.random.split(device_rng(k_env), local_envs)), rng=k_run,
+        env_state=train_env.reset(jax.random.split(base.device_rng(k_env), local_envs)), rng=k_run,
         steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
-    return parallel.strip_weak_types(state)
+    return state
 
   # ---------------------------------------------------------------- one gradient step
   def sgd_step(ts: TrainState, rng) -> tuple[TrainState, dict[str, jax.Array]]:
-    k_sample, k_alpha, k_critic, k_actor = jax.random.split(device_rng(rng), 4)
+    k_sample, k_alpha, k_critic, k_actor = jax.random.split(base.device_rng(rng), 4)
     batch = buffer.sample(ts.replay, k_sample, local_batch)
     a_loss, log_alpha, alpha_opt_state = alpha_update(
         ts.log_alpha, ts.policy_params, ts.normalizer, batch, k_alpha,
@@ -390,7 +345,7 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
     rng, k_act, k_learn = jax.random.split(ts.rng, 3)
     policy = inference_fn((ts.normalizer, ts.policy_params), deterministic=False)
     env_state, transition = acting.actor_step(
-        train_env, ts.env_state, policy, device_rng(k_act),
+        train_env, ts.env_state, policy, base.device_rng(k_act),
         extra_fields=("truncation", "episode_metrics", "episode_done"))
     extras = transition.extras["state_extras"]
     stored = transition._replace(extras={"state_extras": {"truncation": extras["truncation"]},
@@ -420,62 +375,24 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
       metrics[f"train/{k}"] = jnp.sum(m[k] * learning) / jnp.maximum(jnp.sum(learning), 1.0)
     metrics["train/grad_steps"] = ts.grad_steps
     metrics["train/replay_size"] = ts.replay.size * num_devices
-    return parallel.strip_weak_types(ts), metrics
+    return ts, metrics
 
-  # ---------------------------------------------------------------- evaluation
+  # ---------------------------------------------------------------- policy
   def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
     return inference_fn((params[0], params[1]), deterministic=deterministic)
 
-  evaluate_params = loop.task_spec_evaluation(eval_env, make_policy, config.eval_episodes,
-                                              config.eval_seed)
-
-  def evaluate(ts: TrainState, rng: Optional[jax.Array] = None) -> dict[str, jax.Array]:
-    del rng  # TASK_SPEC's episodes come from config.eval_seed
-    return evaluate_params(PolicyParams(ts.normalizer, ts.policy_params))
-
-  specs = _state_specs()
-  # check_vma=False: Brax's pmap semantics (see sea_jax.agents.ppo).
-  init = jax.shard_map(local_init, mesh=mesh, in_specs=P(), out_specs=specs, check_vma=False)
-  chunk = jax.shard_map(local_chunk, mesh=mesh, in_specs=(specs,), out_specs=(specs, P()),
-                        check_vma=False)
-
-  def policy_params(ts: TrainState) -> PolicyParams:
-    return parallel.to_host(PolicyParams(ts.normalizer, ts.policy_params))
-
-  def env_steps(ts: TrainState) -> int:
-    return int(parallel.to_host(ts.steps)) * config.env_steps_per_step
-
-  return Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=make_policy,
-                 policy_params=policy_params, evaluate_params=evaluate_params,
-                 env_steps=env_steps, mesh=mesh, config=config)
+  return base.build_trainer(config, layout, base.Agent(
+      init=local_init, chunk=local_chunk, state_specs=_state_specs(), make_policy=make_policy,
+      policy_params=lambda ts: PolicyParams(ts.normalizer, ts.policy_params),
+      steps=lambda ts: ts.steps, env_steps_per_step=config.env_steps_per_step))
 
 
-def train(
-    config: SACConfig,
-    env: Env,
-    rng: Optional[jax.Array] = None,
-    progress_fn: Optional[ProgressFn] = None,
-    eval_env: Optional[Env] = None,
-) -> tuple[Callable[..., Policy], PolicyParams, dict[str, float]]:
-  """Trains SAC on `env` with this module's chunked loop, Brax's way.
-
-  Not pure: runs chunks on the devices and calls `progress_fn` on the host between them.
-
-  Args:
-    config: the run's settings.
-    env: an unbatched Brax env, usually a `SeaEnv`.
-    rng: `[2]` key of the run; default `jax.random.PRNGKey(config.seed)`.
-    progress_fn: `progress_fn(env_steps, metrics)` at step 0 and after every chunk
-      (see `sea_jax.agents.loop.run_chunks`).
-    eval_env: the `SeaEnv` to evaluate on (default: `env` at the task's full episode length).
-
-  Returns:
-    `(make_policy, params, metrics)`; `params` is Brax's `(normalizer, policy)` (numpy).
-  """
-  start = time.monotonic()
-  trainer = make_trainer(config, env, eval_env)
-  state, metrics = loop.run_chunks(trainer, rng, progress_fn, start)
-  return trainer.make_policy, trainer.policy_params(state), metrics
+def train(config: SACConfig, env: Env, rng: Optional[jax.Array] = None,
+          progress_fn: Optional[ProgressFn] = None, eval_env: Optional[Env] = None
+          ) -> tuple[Callable[..., Policy], PolicyParams, dict[str, float]]:
+  """Trains SAC on `env` with this module's chunked loop (`base.train` over `make_trainer`);
+  `params` are Brax's `(normalizer, policy)` (`PolicyParams`, numpy)."""
+  return base.train(make_trainer, config, env, rng, progress_fn, eval_env)
 
 
 def train_brax(

@@ -71,6 +71,8 @@ import numpy as np
 from flax import struct
 from jax.typing import ArrayLike
 
+from sea_jax.sim import validate
+
 
 @dataclasses.dataclass(frozen=True)
 class DMPConfig:
@@ -99,21 +101,13 @@ class DMPConfig:
   (max q - min q, or 1 where the joint does not move) is not scaled (>= 0)."""
 
   def __post_init__(self):
-    if isinstance(self.n_basis, bool) or not isinstance(self.n_basis, (int, np.integer)) \
-        or self.n_basis < 2:
-      raise ValueError(f"n_basis: got {self.n_basis!r}, must be an integer >= 2")
-    for name in ("alpha_z", "beta_z"):
-      v = getattr(self, name)
-      if v is not None and not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{name}: got {v!r}, must be finite and > 0")
+    validate.integer("n_basis", self.n_basis, low=2)
+    validate.real("alpha_z", self.alpha_z, low=0, low_open=True)
+    validate.real("beta_z", self.beta_z, low=0, low_open=True, optional=True)
     for name in ("final_phase", "overlap"):
-      v = getattr(self, name)
-      if not 0 < v < 1:
-        raise ValueError(f"{name}: got {v!r}, must lie in (0, 1)")
+      validate.real(name, getattr(self, name), low=0, high=1, low_open=True, high_open=True)
     for name in ("regularization", "tail", "scale_eps"):
-      v = getattr(self, name)
-      if not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"{name}: got {v!r}, must be finite and >= 0")
+      validate.real(name, getattr(self, name), low=0)
 
   @property
   def beta(self) -> float:

@@ -55,6 +55,7 @@ from flax import struct
 from sea_jax.control import classical
 
 from sea_jax.sim import dynamics, model as model_lib
+from sea_jax.sim import validate
 
 TASKS = ("seed", "reach")
 ACTION_MODES = ("torque", "position")
@@ -112,6 +113,10 @@ class RewardScales:
   success: float = 1.0
   """Raw: 1 while TASK_SPEC's success test holds."""
 
+  def __post_init__(self):
+    for f in dataclasses.fields(self):  # any sign: a term can be a reward or a penalty
+      validate.real(f.name, getattr(self, f.name))
+
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
@@ -144,25 +149,20 @@ class EnvConfig:
   """Reward of the step on which the physics blew up."""
 
   def __post_init__(self):
-    def choice(name, allowed):
-      v = getattr(self, name)
-      if v not in allowed:
-        raise ValueError(f"{name}: got {v!r}, allowed {allowed}")
-
-    choice("task", TASKS)
-    choice("action_mode", ACTION_MODES)
-    choice("reward", REWARDS)
-    choice("backend", BACKENDS)
-    if not isinstance(self.substeps, int) or self.substeps < 1:
-      raise ValueError(f"substeps: got {self.substeps!r}, must be an integer >= 1")
-    if self.episode_length is not None and (
-        not isinstance(self.episode_length, int) or self.episode_length < 1):
-      raise ValueError(f"episode_length: got {self.episode_length!r}, must be None or an integer >= 1")
+    validate.choice("task", self.task, TASKS)
+    validate.choice("action_mode", self.action_mode, ACTION_MODES)
+    validate.choice("reward", self.reward, REWARDS)
+    validate.choice("backend", self.backend, BACKENDS)
+    validate.integer("substeps", self.substeps, low=1)
+    validate.integer("episode_length", self.episode_length, low=1, optional=True)
     for name in ("kp", "kd", "max_speed"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"{name}: got {getattr(self, name)}, must be > 0")
+      validate.real(name, getattr(self, name), low=0, low_open=True)
+    validate.real("blowup_penalty", self.blowup_penalty)
     if not isinstance(self.arm, model_lib.ArmConfig):
       raise ValueError(f"arm: got {type(self.arm).__name__}, expected sea_jax.sim.model.ArmConfig")
+    if not isinstance(self.reward_scales, RewardScales):
+      raise ValueError(f"reward_scales: got {type(self.reward_scales).__name__}, expected "
+                       "sea_jax.envs.env.RewardScales")
 
   @property
   def horizon(self) -> int:

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from sea_jax.envs.env import SeaSystem
+from sea_jax.sim import validate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,9 +44,9 @@ class DomainRandomization:
 
   def __post_init__(self):
     for f in dataclasses.fields(self):
-      lo, hi = getattr(self, f.name)
-      if not 0 < lo <= hi:
-        raise ValueError(f"{f.name}: got range ({lo}, {hi}), need 0 < low <= high")
+      lo, hi = validate.reals(f.name, getattr(self, f.name), (2,), low=0, low_open=True)
+      if not lo <= hi:
+        raise ValueError(f"{f.name}: got range ({lo:g}, {hi:g}), need 0 < low <= high")
 
 
 def randomize(ranges: DomainRandomization, sys: SeaSystem, rng: jax.Array) -> SeaSystem:

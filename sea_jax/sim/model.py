@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 
 from sea_jax.sim import dynamics
+from sea_jax.sim import validate
 
 NUM_JOINTS = 3
 ROTOR_BODIES = ("rotor1", "rotor2", "rotor3")
@@ -63,29 +64,16 @@ class ArmConfig:
   """Gravity along -z, m/s^2."""
 
   def __post_init__(self):
-    def vec(name):
-      v = np.asarray(getattr(self, name), dtype=float)
-      if v.shape != (NUM_JOINTS,):
-        raise ValueError(f"{name}: got {getattr(self, name)!r}, expected {NUM_JOINTS} values")
-      return v
-
-    k = vec("stiffness")
-    if not np.all(np.isfinite(k)) or np.any(k <= 0):
-      raise ValueError(f"stiffness: got {self.stiffness}, each K must be > 0 Nm/rad")
+    validate.reals("stiffness", self.stiffness, (NUM_JOINTS,), low=0, low_open=True)
+    validate.reals("spring_param", self.spring_param, (NUM_JOINTS,))
+    validate.reals("rotor_inertia", self.rotor_inertia, (NUM_JOINTS, 3), low=0, low_open=True)
     for name in ("rotor_mass", "link_mass"):
-      if np.any(vec(name) <= 0):
-        raise ValueError(f"{name}: got {getattr(self, name)}, each must be > 0 kg")
-    inertia = np.asarray(self.rotor_inertia, dtype=float)
-    if inertia.shape != (NUM_JOINTS, 3) or not np.all(inertia > 0):
-      raise ValueError(f"rotor_inertia: got {self.rotor_inertia}, expected 3 triples of values > 0"
-                       " (a massless rotor is not a series elastic actuator)")
+      validate.reals(name, getattr(self, name), (NUM_JOINTS,), low=0, low_open=True)
     for name in ("rotor_damping", "link_damping"):
-      if not getattr(self, name) >= 0:
-        raise ValueError(f"{name}: got {getattr(self, name)}, must be >= 0 Nm s/rad")
-    if not self.torque_limit > 0:
-      raise ValueError(f"torque_limit: got {self.torque_limit}, must be > 0 Nm")
-    if not self.timestep > 0:
-      raise ValueError(f"timestep: got {self.timestep}, must be > 0 s")
+      validate.real(name, getattr(self, name), low=0)
+    validate.real("torque_limit", self.torque_limit, low=0, low_open=True)
+    validate.real("timestep", self.timestep, low=0, low_open=True)
+    validate.real("gravity", self.gravity)
     self.spring_law()  # validates kinds and parameters
 
   def spring_law(self) -> dynamics.SpringLaw:

@@ -24,6 +24,7 @@ import mujoco
 import numpy as np
 
 from sea_jax.sim import model as model_lib
+from sea_jax.sim import validate
 
 GOAL_RGBA = (0.15, 0.85, 0.3, 0.45)
 INSTALL_HINT = (
@@ -41,9 +42,19 @@ class Camera:
   """A free camera looking at the arm (about 3 m tall, reaching 2 m around the shoulder)."""
 
   lookat: tuple[float, float, float] = (0.0, 0.0, 1.25)
+  """Point the camera looks at, m (world frame)."""
   distance: float = 5.6
+  """Distance from `lookat`, m (> 0)."""
   azimuth: float = 120.0
+  """Azimuth, degrees."""
   elevation: float = -12.0
+  """Elevation, degrees."""
+
+  def __post_init__(self):
+    validate.reals("lookat", self.lookat, (3,))
+    validate.real("distance", self.distance, low=0, low_open=True)
+    for name in ("azimuth", "elevation"):
+      validate.real(name, getattr(self, name))
 
 
 def choose_gl_backend() -> str:

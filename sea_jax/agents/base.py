@@ -1,0 +1,359 @@
+"""The one agent skeleton: run settings every agent shares, and the builder of its `Trainer`.
+
+An agent module (`ppo`, `sac`, `ddpg`) holds only its config (a subclass of `RunConfig`), its
+losses, its `TrainState`, its per-device update and its policy. What every agent does the same
+way lives here, once:
+
+- `RunConfig`: the fields every agent has, under the same names (Brax's where Brax has them),
+  validated once: `num_timesteps`, `num_envs`, `episode_length`, `action_repeat`, `seed`,
+  `eval_every`, `eval_episodes`, `eval_seed`, `stop_success_rate`, `num_devices`.
+- `make_layout(config, env, eval_env, per_device)`: the device mesh (`parallel.make_mesh`), the
+  per-device split of the global sizes, the training episode length and the evaluation env.
+- `device_rng(rng)`: inside the per-device code, a key of this device's own.
+- `build_trainer(config, layout, agent)`: the `loop.Trainer` from an agent's per-device functions:
+  `shard_map` of its init and chunk over the mesh from its partition specs, TASK_SPEC's
+  evaluation on a `SeaEnv` (`loop.task_spec_evaluation`; `generic_evaluation` for any other Brax
+  env, such as the probe envs of the tests), `policy_params` and `env_steps` on the host.
+- `train(make_trainer, config, env, rng, progress_fn, eval_env)`: Brax's `train` shape over the one
+  host loop (`loop.run_chunks`); each agent's `train` is this with its own `make_trainer`.
+
+Public API:
+  `RunConfig`, `Layout`, `make_layout`, `device_rng`, `Agent`, `build_trainer`,
+  `generic_evaluation`, `Repeated`, `repeat_step`, `train`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env
+from brax.envs.base import State as EnvState
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
+
+from sea_jax.envs import env as env_lib
+from sea_jax.envs import evaluation
+from sea_jax.sim import validate
+from sea_jax.agents import loop
+from sea_jax.agents import parallel
+
+AXIS = parallel.AXIS
+Policy = loop.Policy
+ProgressFn = loop.ProgressFn
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+  """The settings every agent's config has, validated on construction.
+
+  Agents subclass it (changing defaults where theirs differ) and call
+  `super().__post_init__()` first in their own `__post_init__`. Env-step counts count
+  single-env control steps (Brax's convention: one vectorized step of `num_envs` envs with
+  `action_repeat` is `num_envs * action_repeat` env steps). `num_envs` is a total over all
+  devices and must divide by the number of devices.
+  """
+
+  num_timesteps: int = 1_000_000
+  """Env steps to train for (rounded up to whole chunks); `train` may stop earlier, see
+  `stop_success_rate`."""
+  num_envs: int = 64
+  """Envs stepped in parallel (over all devices)."""
+  episode_length: Optional[int] = None
+  """Training time limit in env steps, marked as truncation; None: the env's `episode_length`.
+  Evaluation runs the eval env's own episodes (on a `SeaEnv`, the task's full length)."""
+  action_repeat: int = 1
+  """Control steps each action is held for in training (the rewards of the held steps summed)."""
+  seed: int = 0
+  """Seed of the run when `train` gets no `rng`: initial parameters, envs, noise, sampling."""
+  eval_every: int = 1
+  """Evaluate before training (the untrained policy), after every this many chunks and after
+  the last one; 0: only after the last."""
+  eval_episodes: int = evaluation.EVAL_EPISODES
+  """Episodes per evaluation (TASK_SPEC: 256)."""
+  eval_seed: int = evaluation.EVAL_SEED
+  """Seed of the evaluation episodes (TASK_SPEC's fixed seed), the same at every evaluation."""
+  stop_success_rate: Optional[float] = None
+  """`train` stops after the first evaluation whose success rate (`eval/episode_success`) is
+  >= this (TASK_SPEC's solve criterion is 0.9); None: never."""
+  num_devices: Optional[int] = None
+  """Devices to train on: None uses all of `jax.devices()` (every process's, under
+  `jax.distributed`); otherwise the first `num_devices` (single process only)."""
+
+  def __post_init__(self):
+    for name in ("num_timesteps", "num_envs", "action_repeat", "eval_episodes"):
+      validate.integer(name, getattr(self, name), low=1)
+    for name in ("seed", "eval_seed", "eval_every"):
+      validate.integer(name, getattr(self, name), low=0)
+    for name in ("episode_length", "num_devices"):
+      validate.integer(name, getattr(self, name), low=1, optional=True)
+    validate.real("stop_success_rate", self.stop_success_rate, low=0, high=1, optional=True)
+
+  @property
+  def env_steps_per_chunk(self) -> int:
+    """Env steps of one compiled chunk (all envs, all devices); each agent defines it."""
+    raise NotImplementedError(f"{type(self).__name__} defines no env_steps_per_chunk")
+
+
+# --------------------------------------------------------------------------------------------
+# The layout: devices, per-device sizes, episode lengths.
+# --------------------------------------------------------------------------------------------
+
+
+class Layout(NamedTuple):
+  """Where a run's arrays live and how long its episodes are (see `make_layout`).
+
+  Attributes:
+    mesh: the 1-D device mesh (`parallel.make_mesh`).
+    num_devices: devices on the mesh.
+    episode_length: the training time limit in env steps (the config's or the env's).
+    eval_env: the env evaluations run on.
+  """
+
+  mesh: Mesh
+  num_devices: int
+  episode_length: int
+  eval_env: Env
+
+  def local(self, total: int) -> int:
+    """This device's share of a global size that `make_layout` checked divides."""
+    return total // self.num_devices
+
+
+def make_layout(config: RunConfig, env: Env, eval_env: Optional[Env] = None,
+                per_device: Sequence[str] = ()) -> Layout:
+  """The mesh, the checked per-device split, the training episode length and the eval env.
+
+  Args:
+    config: the run's settings.
+    env: the unbatched training env.
+    eval_env: the env to evaluate on; default `loop.full_length_env(env)` (a `SeaEnv` at its
+      task's full episode length, any other env itself).
+    per_device: config fields besides `num_envs` that are global totals split over devices
+      (e.g. `batch_size`, `replay_size`).
+
+  Raises:
+    ValueError: `num_devices` is more than there are; a split size does not divide by the
+      number of devices; `episode_length` is None and the env has no integer `episode_length`.
+  """
+  mesh = parallel.make_mesh(config.num_devices)
+  num_devices = mesh.devices.size
+  for name in ("num_envs", *per_device):
+    if getattr(config, name) % num_devices:
+      raise ValueError(f"{name}: got {getattr(config, name)}, must be divisible by the "
+                       f"{num_devices} devices")
+  episode_length = config.episode_length or getattr(env, "episode_length", None)
+  if not isinstance(episode_length, int) or isinstance(episode_length, bool) or episode_length < 1:
+    raise ValueError(f"episode_length: got None and the env has no integer `episode_length`; "
+                     f"set {type(config).__name__}.episode_length")
+  return Layout(mesh=mesh, num_devices=num_devices, episode_length=episode_length,
+                eval_env=eval_env or loop.full_length_env(env))
+
+
+def device_rng(rng: jax.Array) -> jax.Array:
+  """Inside `shard_map`: `rng` folded with this device's index, so devices draw differently
+  (envs, noise, minibatches) from one replicated key."""
+  return jax.random.fold_in(rng, jax.lax.axis_index(AXIS))
+
+
+# --------------------------------------------------------------------------------------------
+# The generic evaluation (any Brax env).
+# --------------------------------------------------------------------------------------------
+
+
+class Repeated(NamedTuple):
+  """What `repeat_step` returns (leading axis `[num_envs]`)."""
+
+  env_state: EnvState  # after the last of the repeated steps
+  reward: jax.Array  # sum of the rewards of the steps up to and including the first done
+  metrics: dict[str, jax.Array]  # the env's metrics, summed the same way
+  done: jax.Array  # bool: the env's `done` on one of the steps
+  truncation: jax.Array  # bool: that `done` was marked `info['truncation']` (a time limit)
+
+
+def repeat_step(env: Env, env_state: EnvState, action: jax.Array, action_repeat: int) -> Repeated:
+  """Holds `action` for `action_repeat` steps of the vmapped unbatched `env`.
+
+  As Brax's `EpisodeWrapper(action_repeat=...)`, the env keeps being stepped after a `done`
+  inside the repeat; unlike it, rewards and metrics after the first `done` are not counted.
+
+  Args:
+    env: the unbatched Brax env.
+    env_state: `[num_envs]` batched state.
+    action: `[num_envs, action_size]`.
+    action_repeat: steps to hold the action for (static).
+  """
+  def body(carry, _):
+    state, alive, reward, metrics, truncation = carry
+    nstate = jax.vmap(env.step)(state, action)
+    reward = reward + alive * nstate.reward
+    metrics = {k: metrics[k] + alive * v.astype(jnp.float32) for k, v in nstate.metrics.items()}
+    done = (nstate.done > 0).astype(jnp.float32)
+    if "truncation" in nstate.info:  # the env (or a wrapper) marks its time limit, Brax's way
+      truncation = truncation + alive * done * (nstate.info["truncation"] > 0)
+    return (nstate, alive * (1.0 - done), reward, metrics, truncation), None
+
+  zeros = jnp.zeros(action.shape[:1])
+  metrics = {k: zeros for k in env_state.metrics}
+  carry = (env_state, jnp.ones_like(zeros), zeros, metrics, zeros)
+  (nstate, alive, reward, metrics, truncation), _ = jax.lax.scan(
+      body, carry, None, length=action_repeat)
+  return Repeated(env_state=nstate, reward=reward, metrics=metrics, done=alive < 1,
+                  truncation=truncation > 0)
+
+
+def generic_evaluation(eval_env: Env, make_policy: Callable[..., Policy], num_episodes: int,
+                       seed: int, episode_length: int, action_repeat: int
+                       ) -> Callable[[Any], dict[str, jax.Array]]:
+  """`evaluate_params(params) -> metrics` on any Brax env, Brax's evaluator's way.
+
+  The deterministic `make_policy(params)` runs `num_episodes` episodes of `eval_env` (reset keys
+  `split(PRNGKey(seed), num_episodes)`, the same at every call), each action held for
+  `action_repeat` env steps, for `episode_length // action_repeat` decisions; an episode counts
+  up to its first `done` (as Brax's `EvalWrapper`). Metrics: `eval/episode_reward` (mean return)
+  and `eval/episode_<m>` (mean over episodes of the env metric `m` summed over the episode; an
+  env whose `success` metric is set at its last step only thus reports its success rate as
+  `eval/episode_success`).
+  """
+  num_decisions = max(episode_length // action_repeat, 1)
+
+  def evaluate_params(params):
+    policy = make_policy(params, deterministic=True)
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_episodes)
+    state = jax.vmap(eval_env.reset)(keys)
+
+    def body(carry, t):
+      state, active, sums = carry
+      action, _ = policy(state.obs, jax.random.fold_in(keys[0], t))  # deterministic: unused
+      out = repeat_step(eval_env, state, action, action_repeat)
+      values = {**out.metrics, "reward": out.reward}
+      sums = {k: sums[k] + values[k] * active for k in sums}
+      active = active * (1.0 - out.done)
+      return (out.env_state, active, sums), None
+
+    sums = {k: jnp.zeros((num_episodes,)) for k in (*state.metrics, "reward")}
+    active = jnp.ones((num_episodes,))
+    (_, _, sums), _ = jax.lax.scan(body, (state, active, sums), jnp.arange(num_decisions))
+    return {f"eval/episode_{k}": jnp.mean(v) for k, v in sums.items()}
+
+  return evaluate_params
+
+
+# --------------------------------------------------------------------------------------------
+# The builder.
+# --------------------------------------------------------------------------------------------
+
+
+class Agent(NamedTuple):
+  """An agent's own part of a `Trainer`: per-device functions and how to read its state.
+
+  Attributes:
+    init: `init(rng [2]) -> TrainState`, per device (inside `shard_map`; replicated `rng`).
+    chunk: `chunk(state) -> (state, metrics)`, per device: one `lax.scan` of env steps and
+      updates; metrics replicated scalars (reduced over `AXIS` by the agent).
+    state_specs: partition specs of `TrainState` (a pytree prefix): what is sharded along `AXIS`.
+    make_policy: `make_policy(params, deterministic=True) -> Policy`.
+    policy_params: `policy_params(state) -> params`, traced (what `make_policy` takes).
+    steps: `steps(state) -> []` int counter of the state (iterations, vectorized steps, ...).
+    env_steps_per_step: env steps per unit of `steps` (computed on the host, in Python ints, so
+      that large runs do not overflow int32).
+  """
+
+  init: Callable[[jax.Array], Any]
+  chunk: Callable[[Any], tuple[Any, dict[str, jax.Array]]]
+  state_specs: Any
+  make_policy: Callable[..., Policy]
+  policy_params: Callable[[Any], Any]
+  steps: Callable[[Any], jax.Array]
+  env_steps_per_step: int
+
+
+def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Trainer:
+  """The `loop.Trainer` of an agent (see `loop.Trainer` for the contract).
+
+  `init` and `chunk` are the agent's per-device functions under `jax.shard_map` over
+  `layout.mesh` with the agent's `state_specs` (`check_vma=False`: Brax's pmap semantics, which
+  Brax's per-device code expects, and MJX's scans start from per-device-invariant carries that
+  the check rejects; replicated outputs stay equal by `pmean` of gradients and `psum` in the
+  normalizer, which the multi-device tests check), with strong dtypes on their output so a
+  chunk's output is its input's type. `evaluate_params` is TASK_SPEC's evaluation
+  (`loop.task_spec_evaluation`: `config.eval_episodes` episodes from `config.eval_seed`, the
+  policy queried at every control step) where `layout.eval_env` is a `SeaEnv`, and
+  `generic_evaluation` (each action held `config.action_repeat` steps) for any other env;
+  `evaluate(state, rng=None)` is it on the state's policy (the episodes come from
+  `config.eval_seed`, so `rng` is ignored).
+  """
+  def local_init(rng):
+    return parallel.strip_weak_types(agent.init(rng))
+
+  def local_chunk(state):
+    state, metrics = agent.chunk(state)
+    return parallel.strip_weak_types(state), metrics
+
+  specs = agent.state_specs
+  init = jax.shard_map(local_init, mesh=layout.mesh, in_specs=P(), out_specs=specs,
+                       check_vma=False)
+  chunk = jax.shard_map(local_chunk, mesh=layout.mesh, in_specs=(specs,),
+                        out_specs=(specs, P()), check_vma=False)
+
+  eval_env = layout.eval_env
+  if isinstance(eval_env, env_lib.SeaEnv):
+    evaluate_params = loop.task_spec_evaluation(eval_env, agent.make_policy,
+                                                config.eval_episodes, config.eval_seed)
+  else:
+    eval_length = getattr(eval_env, "episode_length", None) or layout.episode_length
+    evaluate_params = generic_evaluation(eval_env, agent.make_policy, config.eval_episodes,
+                                         config.eval_seed, eval_length, config.action_repeat)
+
+  def evaluate(state, rng: Optional[jax.Array] = None) -> dict[str, jax.Array]:
+    del rng  # the episodes come from config.eval_seed
+    return evaluate_params(agent.policy_params(state))
+
+  def policy_params(state):
+    return parallel.to_host(agent.policy_params(state))
+
+  def env_steps(state) -> int:
+    return int(parallel.to_host(agent.steps(state))) * agent.env_steps_per_step
+
+  return loop.Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=agent.make_policy,
+                      policy_params=policy_params, evaluate_params=evaluate_params,
+                      env_steps=env_steps, mesh=layout.mesh, config=config)
+
+
+def train(
+    make_trainer: Callable[[Any, Env, Optional[Env]], loop.Trainer],
+    config: RunConfig,
+    env: Env,
+    rng: Optional[jax.Array] = None,
+    progress_fn: Optional[ProgressFn] = None,
+    eval_env: Optional[Env] = None,
+) -> tuple[Callable[..., Policy], Any, dict[str, float]]:
+  """Trains an agent on `env`, Brax's way: `make_trainer(config, env, eval_env)`, then the one
+  host loop (`loop.run_chunks`).
+
+  Not pure: runs chunks on the devices and calls `progress_fn` on the host between them.
+
+  Args:
+    make_trainer: the agent's `make_trainer(config, env, eval_env) -> Trainer`.
+    config: the run's settings.
+    env: an unbatched Brax env, usually a `SeaEnv`.
+    rng: `[2]` key of the run; default `jax.random.PRNGKey(config.seed)`. The same key gives
+      bitwise the same run on the same devices.
+    progress_fn: `progress_fn(env_steps, metrics)` at step 0 (with the untrained policy's
+      evaluation, where `eval_every > 0`) and after every chunk, metrics as floats
+      (see `loop.run_chunks`).
+    eval_env: the env to evaluate on (default: `env`, at the task's full episode length for a
+      `SeaEnv`).
+
+  Returns:
+    `(make_policy, params, metrics)`: `make_policy(params, deterministic=True)` builds the
+    policy `policy(obs, rng) -> (action, extras)`, `params` (numpy) the trained policy's, and
+    `metrics` those of the last chunk and last evaluation.
+  """
+  start = time.monotonic()
+  trainer = make_trainer(config, env, eval_env)
+  state, metrics = loop.run_chunks(trainer, rng, progress_fn, start)
+  return trainer.make_policy, trainer.policy_params(state), metrics

@@ -1,0 +1,172 @@
+"""The one agent skeleton (`sea_jax.agents.base`): shared run settings, the trainer builder and
+its evaluations.
+
+The agents' own trainers are tested in `test_ddpg.py` and `test_ppo_sac.py`; here, what they
+share: the same run-setting fields (names, defaults, validation) in every registered algorithm,
+the builder on a stand-in agent whose every number is known, the generic evaluation against
+hand-worked returns, and DDPG's evaluation on a `SeaEnv` against TASK_SPEC's evaluator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec as P
+
+from sea_jax.envs import env as env_lib
+from sea_jax.envs import evaluation
+from sea_jax.sim import model
+from sea_jax.agents import base
+from sea_jax.agents import ddpg
+from sea_jax.agents import registry
+
+import probe_envs
+
+RUN_FIELDS = ("num_timesteps", "num_envs", "episode_length", "action_repeat", "seed",
+              "eval_every", "eval_episodes", "eval_seed", "stop_success_rate", "num_devices")
+CONFIG_CLASSES = sorted({algo.load()[1] for algo in registry.ALGOS.values()},
+                        key=lambda c: c.__name__)
+
+
+# --------------------------------------------------------------------------------- settings
+
+
+@pytest.mark.parametrize("cls", CONFIG_CLASSES, ids=lambda c: c.__name__)
+def test_every_agent_config_has_the_run_settings_under_the_same_names(cls):
+  assert issubclass(cls, base.RunConfig)
+  names = [f.name for f in dataclasses.fields(cls)]
+  assert names[:len(RUN_FIELDS)] == list(RUN_FIELDS)
+  config = cls()
+  # TASK_SPEC's evaluation by default: 256 episodes from the fixed seed.
+  assert (config.eval_episodes, config.eval_seed) == (evaluation.EVAL_EPISODES,
+                                                      evaluation.EVAL_SEED)
+  # Brax's names where Brax has them; no agent keeps a name of its own for them.
+  assert {"discounting", "reward_scaling"} <= set(names)
+  assert not {"discount", "reward_scale", "num_eval_envs"} & set(names)
+  assert config.env_steps_per_chunk >= 1
+
+
+@pytest.mark.parametrize("field, value", [
+    ("num_timesteps", 0), ("num_envs", True), ("episode_length", 0), ("action_repeat", 1.0),
+    ("seed", -1), ("eval_every", -1), ("eval_episodes", 0), ("eval_seed", None),
+    ("stop_success_rate", 1.5), ("stop_success_rate", float("nan")), ("num_devices", 0)])
+@pytest.mark.parametrize("cls", CONFIG_CLASSES, ids=lambda c: c.__name__)
+def test_run_settings_are_validated_once_for_every_agent(cls, field, value):
+  with pytest.raises(ValueError, match=f"^{field}: got "):
+    cls(**{field: value})
+
+
+def test_run_config_leaves_the_chunk_size_to_the_agent():
+  with pytest.raises(NotImplementedError, match="RunConfig"):
+    base.RunConfig().env_steps_per_chunk
+
+
+def test_layout_needs_an_episode_length():
+  env = probe_envs.PointMass()
+  env.episode_length = None  # an env without a time limit of its own
+  with pytest.raises(ValueError, match="episode_length: got None .* set DDPGConfig.episode_length"):
+    base.make_layout(ddpg.DDPGConfig(), env)
+  layout = base.make_layout(ddpg.DDPGConfig(episode_length=30), env)
+  assert layout.episode_length == 30 and layout.num_devices == jax.device_count()
+  assert layout.local(64) == 64 // jax.device_count()
+
+
+def test_layout_refuses_more_devices_than_exist():
+  with pytest.raises(ValueError, match="num_devices"):
+    base.make_layout(ddpg.DDPGConfig(num_devices=jax.device_count() + 1), probe_envs.PointMass())
+
+
+# --------------------------------------------------------------------------------- builder
+
+
+class _Counts(NamedTuple):
+  count: jax.Array  # [] int32 chunks done
+  w: jax.Array  # [] the stand-in agent's "parameter"
+
+
+def test_build_trainer_on_a_stand_in_agent():
+  # An agent whose state is a counter and one number: the builder must lay it out on the mesh,
+  # give its outputs strong dtypes, read it on the host and evaluate it.
+  env = probe_envs.Counter(episode_length=6, terminate_at=3)
+  config = ddpg.DDPGConfig(eval_episodes=64, action_repeat=2, eval_seed=5)
+  layout = base.make_layout(config, env)
+
+  def init(rng):
+    del rng
+    return _Counts(count=jnp.zeros((), jnp.int32), w=jnp.asarray(0.5))  # w weakly typed
+
+  def chunk(state):
+    return _Counts(count=state.count + 1_000_000, w=state.w * 2), {"train/w": state.w}
+
+  def make_policy(params, deterministic=True):
+    return lambda obs, rng=None: (jnp.zeros(obs.shape[:-1] + (1,)) + params["w"], {})
+
+  trainer = base.build_trainer(config, layout, base.Agent(
+      init=init, chunk=chunk, state_specs=_Counts(count=P(), w=P()), make_policy=make_policy,
+      policy_params=lambda s: {"w": s.w}, steps=lambda s: s.count, env_steps_per_step=10_000))
+  state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+  assert not state.w.weak_type  # strong dtypes, so a chunk's output has its input's type
+  state, metrics = jax.jit(trainer.chunk)(state)
+  assert float(metrics["train/w"]) == 0.5
+  # 1e6 counts of 1e4 env steps: 1e10, past int32, computed on the host in Python ints.
+  assert trainer.env_steps(state) == 10_000_000_000
+  params = trainer.policy_params(state)
+  assert isinstance(params["w"], np.ndarray) and float(params["w"]) == 1.0
+  # Counter, 6-step episodes, each action held 2 steps (3 decisions); rewards are the step
+  # count t. Episodes with k = 0 run to the time limit: 1 + 2 + ... + 6 = 21. Those with k = 1
+  # terminate at t = 3, inside the second decision: 1 + 2 + 3 = 6 (t = 4, stepped within the
+  # held action after the done, and the third decision are not counted).
+  keys = jax.random.split(jax.random.PRNGKey(5), 64)
+  k = np.array([float(env.reset(key).obs[1]) for key in keys])
+  assert 0 < k.sum() < 64
+  expected = np.mean(np.where(k > 0, 6.0, 21.0))
+  ev = jax.device_get(jax.jit(trainer.evaluate_params)(params))
+  assert float(ev["eval/episode_reward"]) == pytest.approx(expected, abs=1e-5)
+  assert float(jax.jit(trainer.evaluate)(state)["eval/episode_reward"]) == pytest.approx(expected,
+                                                                                          abs=1e-5)
+  assert trainer.mesh is layout.mesh and trainer.config is config
+
+
+def test_generic_evaluation_sums_env_metrics_per_episode():
+  # PointMass sets `success` at the last step only: its episode sum is the outcome, and the
+  # metric's mean over episodes a success rate in [0, 1]; `distance` is summed over the steps.
+  env = probe_envs.PointMass(episode_length=10)
+  evaluate = base.generic_evaluation(env, lambda p, deterministic=True: (
+      lambda obs, rng=None: (jnp.zeros(obs.shape[:-1] + (1,)), {})), num_episodes=32, seed=0,
+      episode_length=10, action_repeat=1)
+  ev = jax.device_get(jax.jit(evaluate)(None))
+  assert set(ev) == {"eval/episode_reward", "eval/episode_success", "eval/episode_distance"}
+  assert 0.0 <= float(ev["eval/episode_success"]) <= 1.0
+  # Zero force from rest: the mass stays put, 10 steps of |x - g| and no action cost.
+  assert float(ev["eval/episode_reward"]) == pytest.approx(-float(ev["eval/episode_distance"]),
+                                                           rel=1e-6)
+
+
+# --------------------------------------------------------------------------------- DDPG
+
+
+def test_ddpg_evaluates_by_task_spec_on_a_sea_env():
+  # Training on 10-step episodes; the evaluation is TASK_SPEC's, on the task's full 500 steps,
+  # from the fixed evaluation seed, the policy queried at every control step.
+  env = env_lib.SeaEnv(env_lib.EnvConfig(arm=model.ArmConfig(timestep=0.01), substeps=1,
+                                         backend="fused", episode_length=10))
+  config = ddpg.DDPGConfig(num_envs=4, batch_size=8, replay_size=64, eval_episodes=4,
+                           actor_hidden_sizes=(8,), critic_hidden_sizes=(8,))
+  trainer = ddpg.make_trainer(config, env)
+  params = trainer.policy_params(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+  metrics = jax.device_get(jax.jit(trainer.evaluate_params)(params))
+  full = env_lib.SeaEnv(dataclasses.replace(env.config, episode_length=None))
+  assert full.episode_length == 500
+  result = jax.device_get(jax.jit(lambda p: evaluation.evaluate(
+      full, evaluation.obs_policy(trainer.make_policy(p)), num_episodes=4,
+      seed=evaluation.EVAL_SEED))(params))
+  np.testing.assert_allclose(metrics["eval/episode_reward"], np.mean(result.episode_return),
+                             rtol=1e-6)
+  np.testing.assert_allclose(metrics["eval/final_error_median"], np.median(result.final_error),
+                             rtol=1e-6)
+  assert float(metrics["eval/episode_success"]) == float(np.mean(result.success))
