@@ -23,6 +23,7 @@ from sea_jax.envs import evaluation
 from sea_jax.sim import model
 from sea_jax.agents import base
 from sea_jax.agents import ddpg
+from sea_jax.agents import loop
 from sea_jax.agents import registry
 
 import probe_envs
@@ -79,6 +80,33 @@ def test_layout_needs_an_episode_length():
 def test_layout_refuses_more_devices_than_exist():
   with pytest.raises(ValueError, match="num_devices"):
     base.make_layout(ddpg.DDPGConfig(num_devices=jax.device_count() + 1), probe_envs.PointMass())
+
+
+def test_off_policy_agents_share_the_replay_settings():
+  from sea_jax.agents import sac
+  for cls in (sac.SACConfig, ddpg.DDPGConfig):
+    assert issubclass(cls, base.OffPolicyConfig)
+    config = cls(num_envs=8, action_repeat=5, steps_per_chunk=10)
+    assert (config.env_steps_per_step, config.env_steps_per_chunk) == (40, 400)  # 8 x 5, x 10
+    with pytest.raises(ValueError, match="^replay_size: got 100, must be >= batch_size"):
+      cls(replay_size=100, batch_size=128)
+    with pytest.raises(ValueError, match="^grad_updates_per_step: got 0"):
+      cls(grad_updates_per_step=0)
+
+
+def test_make_learn_runs_the_updates_only_once_learning():
+  # update: the state counts its calls; its metric is the count before the call.
+  learn = base.make_learn(lambda n, rng: (n + 1, {"a": n.astype(jnp.float32)}), num_updates=3,
+                          metric_keys=("a",))
+  n, metrics = jax.jit(learn)(jnp.int32(0), jax.random.PRNGKey(0), jnp.bool_(True))
+  assert int(n) == 3 and float(metrics["a"]) == 1.0  # mean of 0, 1, 2
+  n, metrics = jax.jit(learn)(jnp.int32(0), jax.random.PRNGKey(0), jnp.bool_(False))
+  assert int(n) == 0 and float(metrics["a"]) == 0.0
+  # A chunk's means count only the steps that learned: (2 + 4) / 2 = 3; none learned: 0.
+  m = {"learning": jnp.array([0.0, 1.0, 1.0]), "a": jnp.array([0.0, 2.0, 4.0])}
+  assert float(base.learning_means(m, ("a",))["train/a"]) == 3.0
+  m = {"learning": jnp.zeros(3), "a": jnp.zeros(3)}
+  assert float(base.learning_means(m, ("a",))["train/a"]) == 0.0
 
 
 # --------------------------------------------------------------------------------- builder
@@ -147,26 +175,27 @@ def test_generic_evaluation_sums_env_metrics_per_episode():
                                                            rel=1e-6)
 
 
-# --------------------------------------------------------------------------------- DDPG
+# --------------------------------------------------------------------------------- TASK_SPEC
 
 
-def test_ddpg_evaluates_by_task_spec_on_a_sea_env():
-  # Training on 10-step episodes; the evaluation is TASK_SPEC's, on the task's full 500 steps,
-  # from the fixed evaluation seed, the policy queried at every control step.
+@pytest.mark.parametrize("algo", ["ppo", "sac", "ddpg"])
+def test_every_agent_evaluates_by_task_spec_on_a_sea_env(algo, monkeypatch):
+  # Training on 10-step episodes; the evaluation must be TASK_SPEC's (`loop.task_spec_evaluation`)
+  # on the task's full 500 steps, from the fixed evaluation seed, and be what the trainer's
+  # `evaluate_params` runs. (That function against `evaluation.evaluate`: the PPO learning test
+  # in `test_ppo_sac.py`.)
+  calls = []
+
+  def spy(eval_env, make_policy, num_episodes, seed):
+    calls.append((eval_env, num_episodes, seed))
+    return lambda params: {"eval/spy": params}
+
+  monkeypatch.setattr(loop, "task_spec_evaluation", spy)
   env = env_lib.SeaEnv(env_lib.EnvConfig(arm=model.ArmConfig(timestep=0.01), substeps=1,
                                          backend="fused", episode_length=10))
-  config = ddpg.DDPGConfig(num_envs=4, batch_size=8, replay_size=64, eval_episodes=4,
-                           actor_hidden_sizes=(8,), critic_hidden_sizes=(8,))
-  trainer = ddpg.make_trainer(config, env)
-  params = trainer.policy_params(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
-  metrics = jax.device_get(jax.jit(trainer.evaluate_params)(params))
-  full = env_lib.SeaEnv(dataclasses.replace(env.config, episode_length=None))
-  assert full.episode_length == 500
-  result = jax.device_get(jax.jit(lambda p: evaluation.evaluate(
-      full, evaluation.obs_policy(trainer.make_policy(p)), num_episodes=4,
-      seed=evaluation.EVAL_SEED))(params))
-  np.testing.assert_allclose(metrics["eval/episode_reward"], np.mean(result.episode_return),
-                             rtol=1e-6)
-  np.testing.assert_allclose(metrics["eval/final_error_median"], np.median(result.final_error),
-                             rtol=1e-6)
-  assert float(metrics["eval/episode_success"]) == float(np.mean(result.success))
+  module, config_cls = registry.ALGOS[algo].load()
+  trainer = module.make_trainer(config_cls(num_envs=8, eval_episodes=4), env)
+  [(eval_env, num_episodes, seed)] = calls
+  assert isinstance(eval_env, env_lib.SeaEnv) and eval_env.episode_length == 500
+  assert (num_episodes, seed) == (4, evaluation.EVAL_SEED)
+  assert trainer.evaluate_params("params") == {"eval/spy": "params"}

@@ -1,9 +1,9 @@
 """The shared config validators (`sea_jax.sim.validate`) and their use in every config.
 
 Every public frozen dataclass of the library layers (`sim`, `control`, `envs`, `agents`; not the
-pytrees of traced values) is found by walking the package, and every float field of each (found from its type hints: `float`,
-`Optional[float]`, tuples of floats) is set to NaN, +inf and -inf in turn: each must be refused
-with a `ValueError` whose message starts with the field's name. A new config, or a new float
+pytrees of traced values) is found by walking the package, and every float field of each (found
+from its type hints: `float`, `Optional[float]`, tuples of floats) is set to NaN, +inf and -inf
+in turn: each must be refused with a `ValueError` whose message starts with the field's name. A new config, or a new float
 field of an old one, is covered without editing this file.
 """
 

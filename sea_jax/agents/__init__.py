@@ -1,7 +1,8 @@
 """Learning agents: one module per algorithm and the modules they share.
 
-Algorithms: `ppo` (Brax's PPO), `sac` (Brax's SAC), `ddpg` (DDPG and TD3). Shared: `loop` (the
-`Trainer` contract and the host training loop), `parallel` (the device mesh over devices and
+Algorithms: `ppo` (Brax's PPO), `sac` (Brax's SAC), `ddpg` (DDPG and TD3). Shared: `base` (the
+run settings every agent config has, and the builder of its `Trainer`), `loop` (the `Trainer`
+contract and the host training loop), `parallel` (the device mesh over devices and
 processes), `networks`, `replay` (the on-device ring buffer).
 
 Import the modules, e.g. `from sea_jax.agents import ddpg`; nothing heavy is imported here.

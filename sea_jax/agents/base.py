@@ -17,9 +17,14 @@ way lives here, once:
 - `train(make_trainer, config, env, rng, progress_fn, eval_env)`: Brax's `train` shape over the one
   host loop (`loop.run_chunks`); each agent's `train` is this with its own `make_trainer`.
 
+Off-policy agents (SAC, DDPG, TD3) share `OffPolicyConfig` (steps per chunk, gradient steps per
+env step, batch and replay sizes), `make_learn` (the gradient steps once learning has started)
+and `learning_means` (their metrics over a chunk).
+
 Public API:
-  `RunConfig`, `Layout`, `make_layout`, `device_rng`, `Agent`, `build_trainer`,
-  `generic_evaluation`, `Repeated`, `repeat_step`, `train`.
+  `RunConfig`, `OffPolicyConfig`, `Layout`, `make_layout`, `device_rng`, `Agent`,
+  `build_trainer`, `generic_evaluation`, `Repeated`, `repeat_step`, `make_learn`,
+  `learning_means`, `train`.
 """
 
 from __future__ import annotations
@@ -96,6 +101,87 @@ class RunConfig:
   def env_steps_per_chunk(self) -> int:
     """Env steps of one compiled chunk (all envs, all devices); each agent defines it."""
     raise NotImplementedError(f"{type(self).__name__} defines no env_steps_per_chunk")
+
+
+@dataclasses.dataclass(frozen=True)
+class OffPolicyConfig(RunConfig):
+  """`RunConfig` plus the settings every off-policy agent (SAC, DDPG, TD3) has: a replay buffer
+  and gradient steps after each vectorized env step.
+
+  `batch_size` and `replay_size` are totals over all devices and must divide by the number of
+  devices (`OFF_POLICY_PER_DEVICE`).
+  """
+
+  steps_per_chunk: int = 500
+  """Vectorized env steps (each `action_repeat` env steps of all envs) per compiled chunk;
+  control returns to the host between chunks."""
+  grad_updates_per_step: int = 1
+  """Gradient steps after each vectorized env step (of `num_envs` transitions)."""
+  batch_size: int = 256
+  """Minibatch size of a gradient step (over all devices)."""
+  replay_size: int = 1_000_000
+  """Replay buffer capacity in transitions (over all devices)."""
+
+  def __post_init__(self):
+    super().__post_init__()
+    for name in ("steps_per_chunk", "grad_updates_per_step", "batch_size", "replay_size"):
+      validate.integer(name, getattr(self, name), low=1)
+    if self.replay_size < self.batch_size:
+      raise ValueError(f"replay_size: got {self.replay_size}, must be >= batch_size "
+                       f"({self.batch_size})")
+
+  @property
+  def env_steps_per_step(self) -> int:
+    """Env steps of one vectorized step (all envs, all devices)."""
+    return self.num_envs * self.action_repeat
+
+  @property
+  def env_steps_per_chunk(self) -> int:
+    """Env steps of one chunk."""
+    return self.env_steps_per_step * self.steps_per_chunk
+
+
+OFF_POLICY_PER_DEVICE = ("batch_size", "replay_size")
+"""The `OffPolicyConfig` sizes that are split over devices (`make_layout`'s `per_device`)."""
+
+
+def make_learn(update: Callable[[Any, jax.Array], tuple[Any, dict[str, jax.Array]]],
+               num_updates: int, metric_keys: Sequence[str]
+               ) -> Callable[[Any, jax.Array, jax.Array], tuple[Any, dict[str, jax.Array]]]:
+  """An off-policy agent's gradient steps after an env step, once learning has started.
+
+  Args:
+    update: `update(state, rng) -> (state, metrics)`, one gradient step (per device); its
+      metrics are the scalars named `metric_keys`.
+    num_updates: gradient steps per call (`grad_updates_per_step`).
+    metric_keys: the names of `update`'s metrics.
+
+  Returns:
+    `learn(state, rng, learning) -> (state, metrics)`: where `learning` (a `[]` bool),
+    `num_updates` updates in a `lax.scan` over `split(rng, num_updates)` and their metrics'
+    means; otherwise the state unchanged and zeros.
+  """
+  def run(state, rng):
+    state, metrics = jax.lax.scan(update, state, jax.random.split(rng, num_updates))
+    return state, jax.tree.map(jnp.mean, metrics)
+
+  def skip(state, rng):
+    del rng
+    return state, {k: jnp.zeros(()) for k in metric_keys}
+
+  def learn(state, rng, learning):
+    return jax.lax.cond(learning, run, skip, state, rng)
+
+  return learn
+
+
+def learning_means(metrics: dict[str, jax.Array], metric_keys: Sequence[str]
+                   ) -> dict[str, jax.Array]:
+  """`train/<k>`: the mean of `metrics[k]` (`[steps]`, from `make_learn`) over a chunk's steps
+  that learned (`metrics['learning']`, `[steps]` of 0 or 1), 0 where none did."""
+  learning = metrics["learning"]
+  return {f"train/{k}": jnp.sum(metrics[k] * learning) / jnp.maximum(jnp.sum(learning), 1.0)
+          for k in metric_keys}
 
 
 # --------------------------------------------------------------------------------------------

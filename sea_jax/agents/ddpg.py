@@ -74,9 +74,9 @@ NOISE_TYPES = ("ou", "gaussian")
 
 
 @dataclasses.dataclass(frozen=True)
-class DDPGConfig(base.RunConfig):
-  """Settings of a DDPG or TD3 run, validated on construction (the run settings:
-  `base.RunConfig`, whose defaults are DDPG's).
+class DDPGConfig(base.OffPolicyConfig):
+  """Settings of a DDPG or TD3 run, validated on construction (the run and replay settings:
+  `base.OffPolicyConfig`, whose defaults are DDPG's).
 
   The defaults are generic (TD3 paper-like, one env step per action); `SEA_SETTINGS` holds the
   overrides that learn the SEA arm's tasks quickly on a 2-core CPU (the `sea-jax` CLI starts
@@ -91,17 +91,8 @@ class DDPGConfig(base.RunConfig):
   """Env steps each action is held for (the agent acts at the env's rate / action_repeat);
   the transition's reward is the sum over them. Training episode lengths must be multiples of
   it. The SEA arm needs about 5 (see the module docstring and `SEA_SETTINGS`)."""
-  steps_per_chunk: int = 500
-  """Agent steps (each `action_repeat` env steps of all envs) per compiled chunk; control
-  returns to the host between chunks."""
   warmup_steps: int = 5_000
   """Env steps with uniform random actions before the first gradient step."""
-  replay_size: int = 1_000_000
-  """Replay buffer capacity in transitions (over all devices)."""
-  batch_size: int = 256
-  """Minibatch size of a gradient step (over all devices)."""
-  grad_updates_per_step: int = 1
-  """Gradient steps after each vectorized env step (so `num_envs` transitions per update)."""
   actor_learning_rate: float = 3e-4
   """Adam step size of the actor."""
   critic_learning_rate: float = 3e-4
@@ -144,9 +135,7 @@ class DDPGConfig(base.RunConfig):
 
   def __post_init__(self):
     super().__post_init__()
-    for name in ("steps_per_chunk", "replay_size", "batch_size", "grad_updates_per_step",
-                 "policy_delay"):
-      validate.integer(name, getattr(self, name), low=1)
+    validate.integer("policy_delay", self.policy_delay, low=1)
     validate.integer("warmup_steps", self.warmup_steps, low=0)
     validate.choice("exploration_noise", self.exploration_noise, NOISE_TYPES)
     validate.choice("activation", self.activation, tuple(networks.ACTIVATIONS))
@@ -157,16 +146,8 @@ class DDPGConfig(base.RunConfig):
     for name in ("noise_std", "policy_noise", "noise_clip"):
       validate.real(name, getattr(self, name), low=0)
     validate.real("ou_theta", self.ou_theta, low=0, high=1)
-    if self.replay_size < self.batch_size:
-      raise ValueError(f"replay_size: got {self.replay_size}, must be >= batch_size "
-                       f"({self.batch_size})")
     for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
       validate.sizes(name, getattr(self, name))
-
-  @property
-  def env_steps_per_chunk(self) -> int:
-    """Env steps of one chunk (all envs, all devices)."""
-    return self.steps_per_chunk * self.num_envs * self.action_repeat
 
   @property
   def num_critics(self) -> int:
@@ -503,7 +484,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
       hold one step of all envs, or the episode length is unknown or not a multiple of
       `action_repeat`.
   """
-  layout = base.make_layout(config, env, eval_env, per_device=("batch_size",))
+  layout = base.make_layout(config, env, eval_env, per_device=base.OFF_POLICY_PER_DEVICE)
   local_envs = layout.local(config.num_envs)
   local_batch = layout.local(config.batch_size)
   capacity = layout.local(config.replay_size)
@@ -591,11 +572,8 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
                "target": jax.lax.pmean(jnp.mean(target), AXIS)}
     return ts, metrics
 
-  def learn(ts: TrainState, rng) -> tuple[TrainState, dict[str, jax.Array]]:
-    ts, metrics = jax.lax.scan(update, ts, jax.random.split(rng, config.grad_updates_per_step))
-    return ts, jax.tree.map(jnp.mean, metrics)
-
   learn_keys = ("critic_loss", "actor_loss", "q", "target")
+  learn = base.make_learn(update, config.grad_updates_per_step, learn_keys)
 
   # ---------------------------------------------------------------- one env step
   def train_step(ts: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -631,9 +609,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
         rng=rng, env_steps=ts.env_steps + config.num_envs * config.action_repeat)
 
     learning = ts.env_steps >= config.warmup_steps
-    ts, learn_metrics = jax.lax.cond(
-        learning, learn, lambda ts, _: (ts, {k: jnp.zeros(()) for k in learn_keys}),
-        ts, k_learn)
+    ts, learn_metrics = learn(ts, k_learn, learning)
     step_metrics.update(learn_metrics)
     step_metrics["learning"] = learning.astype(jnp.float32)
     return ts, step_metrics
@@ -645,9 +621,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     metrics = {f"train/{k}": v / episodes for k, v in sums.items()}
     metrics["train/episodes"] = jax.lax.psum(jnp.sum(m["episodes"]), AXIS)
     metrics["train/truncations"] = jax.lax.psum(jnp.sum(m["truncations"]), AXIS)
-    learning = m["learning"]
-    for k in learn_keys:
-      metrics[f"train/{k}"] = jnp.sum(m[k] * learning) / jnp.maximum(jnp.sum(learning), 1.0)
+    metrics.update(base.learning_means(m, learn_keys))
     metrics["train/env_steps"] = ts.env_steps
     metrics["train/grad_steps"] = ts.grad_steps
     return ts, metrics

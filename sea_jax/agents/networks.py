@@ -115,3 +115,15 @@ def _uniform(scale: float) -> Callable[..., jax.Array]:
   def init(key, shape, dtype=jnp.float32):
     return jax.random.uniform(key, shape, dtype, -scale, scale)
   return init
+
+
+def make_brax_policy(inference_fn: Callable[..., Any]) -> Callable[..., Any]:
+  """`make_policy(params, deterministic=True) -> policy` from a Brax inference function
+  (`make_inference_fn` of Brax's PPO or SAC networks).
+
+  Brax's inference functions take `(normalizer, policy)` parameters; `params` may hold more
+  after those two (PPO's `(normalizer, policy, value)`: the value is not needed to act).
+  """
+  def make_policy(params, deterministic: bool = True):
+    return inference_fn((params[0], params[1]), deterministic=deterministic)
+  return make_policy

@@ -327,8 +327,8 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     The trainer.
 
   Raises:
-    ValueError: a size does not divide by the number of devices, or the episode length is
-      unknown.
+    ValueError: `num_envs` does not divide by the devices times `num_minibatches`, or see
+      `base.make_layout`.
   """
   layout = base.make_layout(config, env, eval_env)
   if config.num_envs % (layout.num_devices * config.num_minibatches):
@@ -429,17 +429,13 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     metrics["train/iterations"] = ts.iterations
     return ts, metrics
 
-  # ---------------------------------------------------------------- policy
-  def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
-    return inference_fn((params[0], params[1]), deterministic=deterministic)
-
   def policy_params(ts: TrainState) -> PolicyParams:
     return PolicyParams(ts.normalizer, ts.params.policy, ts.params.value)
 
   return base.build_trainer(config, layout, base.Agent(
-      init=local_init, chunk=local_chunk, state_specs=_state_specs(), make_policy=make_policy,
-      policy_params=policy_params, steps=lambda ts: ts.iterations,
-      env_steps_per_step=config.env_steps_per_iteration))
+      init=local_init, chunk=local_chunk, state_specs=_state_specs(),
+      make_policy=networks.make_brax_policy(inference_fn), policy_params=policy_params,
+      steps=lambda ts: ts.iterations, env_steps_per_step=config.env_steps_per_iteration))
 
 
 # --------------------------------------------------------------------------------------------
@@ -509,11 +505,7 @@ def train_brax(
   start = time.monotonic()
   eval_env = eval_env or loop.full_length_env(env)
   nets_for_eval = make_networks(config, env.observation_size, env.action_size)
-  inference_fn = ppo_networks.make_inference_fn(nets_for_eval)
-
-  def policy_of(params, deterministic=True):  # Brax's params: (normalizer, policy, value)
-    return inference_fn((params[0], params[1]), deterministic=deterministic)
-
+  policy_of = networks.make_brax_policy(ppo_networks.make_inference_fn(nets_for_eval))
   evaluate_jit = jax.jit(loop.task_spec_evaluation(eval_env, policy_of, config.eval_episodes,
                                                    config.eval_seed))
   latest: dict[str, Any] = {}

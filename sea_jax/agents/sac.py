@@ -86,16 +86,17 @@ def default_target_entropy(env: Env) -> float:
 
 
 @dataclasses.dataclass(frozen=True)
-class SACConfig(base.RunConfig):
-  """Settings of a SAC run, validated on construction (the run settings: `base.RunConfig`).
+class SACConfig(base.OffPolicyConfig):
+  """Settings of a SAC run, validated on construction (the run and replay settings:
+  `base.OffPolicyConfig`).
 
   The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in 77 s, 4.8 M
   env steps, 100% success, with `benchmarks/time_to_solve.py`) and `seed` in torque mode (171 s).
   They are DDPG's `SEA_SETTINGS` where the two share a meaning: each action is held for 5
   control steps (`action_repeat=5`, 20 Hz decisions), 128 envs, 2 gradient steps per vectorized
-  step (one per 320 env steps), a discount of 0.95 per transition (about a second), step size 1e-3, 128-unit networks, and the SAC paper's
-  target entropy `-action_size` (Brax's `-0.5 * action_size` keeps the policy too wide for the
-  success test's 0.05 rad). The previous defaults (64 envs, `action_repeat=10`, 8 gradient steps
+  step (one per 320 env steps), a discount of 0.95 per transition (about a second), step size
+  1e-3, 128-unit networks, and the SAC paper's target entropy `-action_size` (Brax's
+  `-0.5 * action_size` keeps the policy too wide for the success test's 0.05 rad). The previous defaults (64 envs, `action_repeat=10`, 8 gradient steps
   per vectorized step, Brax's target entropy) reached about 60% on `reach` in 5 minutes. In
   torque mode the target entropy is 0 by default (`default_target_entropy`).
 
@@ -111,13 +112,8 @@ class SACConfig(base.RunConfig):
   long enough for a link-angle reference to show in the return (see `sea_jax.agents.ppo`)."""
   eval_every: int = 4
   steps_per_chunk: int = 100
-  """Vectorized env steps per compiled chunk; control returns to the host between chunks."""
   grad_updates_per_step: int = 2
-  """Gradient steps after each vectorized env step (of `num_envs` transitions)."""
-  batch_size: int = 256
-  """Minibatch size of a gradient step (over all devices)."""
   replay_size: int = 500_000
-  """Replay capacity in transitions (over all devices)."""
   min_replay_size: int = 8_192
   """Transitions collected (by the initial policy) before the first gradient step."""
   learning_rate: float = 1e-3
@@ -143,8 +139,6 @@ class SACConfig(base.RunConfig):
 
   def __post_init__(self):
     super().__post_init__()
-    for name in ("steps_per_chunk", "grad_updates_per_step", "batch_size", "replay_size"):
-      validate.integer(name, getattr(self, name), low=1)
     validate.integer("min_replay_size", self.min_replay_size, low=0)
     for name in ("learning_rate", "alpha_learning_rate", "reward_scaling"):
       validate.real(name, getattr(self, name), low=0, low_open=True)
@@ -157,16 +151,6 @@ class SACConfig(base.RunConfig):
                        f"{self.min_replay_size})")
     validate.choice("activation", self.activation, tuple(networks.ACTIVATIONS))
     validate.sizes("hidden_sizes", self.hidden_sizes)
-
-  @property
-  def env_steps_per_step(self) -> int:
-    """Env steps of one vectorized step (all envs, all devices)."""
-    return self.num_envs * self.action_repeat
-
-  @property
-  def env_steps_per_chunk(self) -> int:
-    """Env steps of one chunk."""
-    return self.env_steps_per_step * self.steps_per_chunk
 
 
 # --------------------------------------------------------------------------------------------
@@ -262,16 +246,13 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
     The trainer.
 
   Raises:
-    ValueError: a size does not divide by the number of devices, or the episode length is
-      unknown.
+    ValueError: see `base.make_layout`.
   """
-  layout = base.make_layout(config, env, eval_env, per_device=("batch_size", "replay_size"))
+  layout = base.make_layout(config, env, eval_env, per_device=base.OFF_POLICY_PER_DEVICE)
   num_devices = layout.num_devices
   local_envs = layout.local(config.num_envs)
   local_batch = layout.local(config.batch_size)
-  episode_length = layout.episode_length
-
-  train_env = wrappers.wrap_for_training(env, episode_length=episode_length,
+  train_env = wrappers.wrap_for_training(env, episode_length=layout.episode_length,
                                          action_repeat=config.action_repeat)
   obs_size, action_size = env.observation_size, env.action_size
   nets = make_networks(config, obs_size, action_size)
@@ -302,14 +283,14 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
         observation=zeros_obs, action=jnp.zeros((action_size,), jnp.float32),
         reward=jnp.zeros(()), discount=jnp.zeros(()), next_observation=zeros_obs,
         extras={"state_extras": {"truncation": jnp.zeros(())}, "policy_extras": {}})
-    state = TrainState(
+    env_state = train_env.reset(jax.random.split(base.device_rng(k_env), local_envs))
+    return TrainState(
         policy_params=policy_params, q_params=q_params, target_q_params=q_params,
         log_alpha=log_alpha, policy_opt_state=policy_opt.init(policy_params),
         q_opt_state=q_opt.init(q_params), alpha_opt_state=alpha_opt.init(log_alpha),
         normalizer=running_statistics.init_state(zeros_obs), replay=buffer.init(example),
-        env_state=train_env.reset(jax.random.split(base.device_rng(k_env), local_envs)), rng=k_run,
-        steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
-    return state
+        env_state=env_state, rng=k_run, steps=jnp.zeros((), jnp.int32),
+        grad_steps=jnp.zeros((), jnp.int32))
 
   # ---------------------------------------------------------------- one gradient step
   def sgd_step(ts: TrainState, rng) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -335,10 +316,7 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
     return ts, jax.tree.map(lambda m: jax.lax.pmean(m, AXIS), metrics)
 
   learn_keys = ("critic_loss", "actor_loss", "alpha_loss", "alpha")
-
-  def learn(ts: TrainState, rng) -> tuple[TrainState, dict[str, jax.Array]]:
-    ts, metrics = jax.lax.scan(sgd_step, ts, jax.random.split(rng, config.grad_updates_per_step))
-    return ts, jax.tree.map(jnp.mean, metrics)
+  learn = base.make_learn(sgd_step, config.grad_updates_per_step, learn_keys)
 
   # ---------------------------------------------------------------- one env step
   def train_step(ts: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -359,8 +337,7 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
 
     # Every device holds the same number of transitions, so this is the same on all of them.
     learning = ts.replay.size * num_devices >= config.min_replay_size
-    ts, learn_metrics = jax.lax.cond(
-        learning, learn, lambda ts, _: (ts, {k: jnp.zeros(()) for k in learn_keys}), ts, k_learn)
+    ts, learn_metrics = learn(ts, k_learn, learning)
     ended = extras["episode_done"]
     metrics = {"episodes": {k: jnp.sum(v * ended) for k, v in extras["episode_metrics"].items()},
                "num_episodes": jnp.sum(ended), "learning": learning.astype(jnp.float32),
@@ -370,19 +347,14 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
   def local_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
     ts, m = jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
     metrics = loop.episode_metrics(m["num_episodes"], m["episodes"])
-    learning = m["learning"]
-    for k in learn_keys:
-      metrics[f"train/{k}"] = jnp.sum(m[k] * learning) / jnp.maximum(jnp.sum(learning), 1.0)
+    metrics.update(base.learning_means(m, learn_keys))
     metrics["train/grad_steps"] = ts.grad_steps
     metrics["train/replay_size"] = ts.replay.size * num_devices
     return ts, metrics
 
-  # ---------------------------------------------------------------- policy
-  def make_policy(params: PolicyParams, deterministic: bool = True) -> Policy:
-    return inference_fn((params[0], params[1]), deterministic=deterministic)
-
   return base.build_trainer(config, layout, base.Agent(
-      init=local_init, chunk=local_chunk, state_specs=_state_specs(), make_policy=make_policy,
+      init=local_init, chunk=local_chunk, state_specs=_state_specs(),
+      make_policy=networks.make_brax_policy(inference_fn),
       policy_params=lambda ts: PolicyParams(ts.normalizer, ts.policy_params),
       steps=lambda ts: ts.steps, env_steps_per_step=config.env_steps_per_step))
 
