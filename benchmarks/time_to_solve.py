@@ -218,7 +218,8 @@ def worker(args: argparse.Namespace) -> None:
   # below make its evaluations timed (every --eval-interval s of training) and stop it at the
   # first solving evaluation or at the cap.
   evaluate_fn = loop.task_spec_evaluation(task_env, trainer.make_policy,
-                                          evaluation.EVAL_EPISODES, evaluation.EVAL_SEED)
+                                          evaluation.EVAL_EPISODES, evaluation.EVAL_SEED,
+                                          trainer.policy_env)
   clock = {"last_eval_end": None, "stop": False}
 
   def on_phase(phase):
@@ -260,7 +261,7 @@ def worker(args: argparse.Namespace) -> None:
     # Outside the timed part: the final policy on the reference backend.
     mjx_env = env_lib.SeaEnv(dataclasses.replace(task_env.config, backend="mjx"))
     mjx_eval = loop.task_spec_evaluation(mjx_env, trainer.make_policy, evaluation.EVAL_EPISODES,
-                                         evaluation.EVAL_SEED)
+                                         evaluation.EVAL_SEED, trainer.policy_env)
     metrics = parallel.to_host(jax.jit(mjx_eval)(trainer.policy_params(state)))
     curve.set(mjx_check={"backend": "mjx", **score(metrics)}, mjx_check_of_last=True)
 

@@ -354,10 +354,10 @@ def test_randomized_parameters_reach_the_physics(env):
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(s.pipeline_state.qpos[i])
     # Replay the internal controller with the nominal model, like the env does.
-    ref = env_lib.control.motor_reference(env.geometry, env.spring_law,
+    ref = env_lib.classical.motor_reference(env.geometry, env.spring_law,
                                           env_lib.POSITION_RANGE * a[i])
     for _ in range(env.config.substeps):
-      u = env_lib.control.motor_pd(env.gains, ref, d.qpos[idx.theta_qpos], d.qvel[idx.theta_dof])
+      u = env_lib.classical.motor_pd(env.gains, ref, d.qpos[idx.theta_qpos], d.qvel[idx.theta_dof])
       d.ctrl[:] = np.clip(np.asarray(u), -100, 100)
       mujoco.mj_step(m, d)
     np.testing.assert_allclose(s2.pipeline_state.qpos[i], d.qpos, atol=1e-4)

@@ -346,6 +346,8 @@ class Agent(NamedTuple):
     steps: `steps(state) -> []` int counter of the state (iterations, vectorized steps, ...).
     env_steps_per_step: env steps per unit of `steps` (computed on the host, in Python ints, so
       that large runs do not overflow int32).
+    policy_env: `policy_env(env, params) -> env` where the policy acts in another env than the
+      task's (`loop.Trainer.policy_env`); default the task's env itself.
   """
 
   init: Callable[[jax.Array], Any]
@@ -355,6 +357,7 @@ class Agent(NamedTuple):
   policy_params: Callable[[Any], Any]
   steps: Callable[[Any], jax.Array]
   env_steps_per_step: int
+  policy_env: Callable[[Env, Any], Env] = loop.same_env
 
 
 def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Trainer:
@@ -388,7 +391,8 @@ def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Train
   eval_env = layout.eval_env
   if isinstance(eval_env, env_lib.SeaEnv):
     evaluate_params = loop.task_spec_evaluation(eval_env, agent.make_policy,
-                                                config.eval_episodes, config.eval_seed)
+                                                config.eval_episodes, config.eval_seed,
+                                                agent.policy_env)
   else:
     eval_length = getattr(eval_env, "episode_length", None) or layout.episode_length
     evaluate_params = generic_evaluation(eval_env, agent.make_policy, config.eval_episodes,
@@ -406,7 +410,8 @@ def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Train
 
   return loop.Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=agent.make_policy,
                       policy_params=policy_params, evaluate_params=evaluate_params,
-                      env_steps=env_steps, mesh=layout.mesh, config=config)
+                      env_steps=env_steps, mesh=layout.mesh, config=config,
+                      policy_env=agent.policy_env)
 
 
 def train(

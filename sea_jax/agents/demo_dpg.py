@@ -667,7 +667,8 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
 
   return loop.Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=make_policy,
                       policy_params=policy_params, evaluate_params=evaluate_params,
-                      env_steps=env_steps, mesh=mesh, config=config)
+                      env_steps=env_steps, mesh=mesh, config=config,
+                      policy_env=lambda env_, params: policy_env(config, env_, params, base_dmp))
 
 
 def _generic_evaluation(env: Env, policy: loop.Policy, num_episodes: int, seed: int

@@ -41,6 +41,12 @@ ProgressFn = Callable[[int, Mapping[str, float]], None]
 """`progress_fn(env_steps, metrics)`, called on the host between chunks."""
 
 
+def same_env(env: Env, params: Any) -> Env:
+  """`Trainer.policy_env` of every agent whose policy acts in the task's env itself."""
+  del params
+  return env
+
+
 class Trainer(NamedTuple):
   """Pure functions of a run; jit them at the top (`run_chunks` does).
 
@@ -59,6 +65,10 @@ class Trainer(NamedTuple):
     mesh: the device mesh (`sea_jax.agents.parallel`).
     config: the run's settings (a frozen dataclass with `num_timesteps`, `seed`, `eval_every`,
       `stop_success_rate` and the property `env_steps_per_chunk`).
+    policy_env: `policy_env(env, params) -> env`: the env a policy with these parameters acts in,
+      given the task's env (the env itself, `same_env`, for every agent whose policy reads the
+      task's observation; the demonstration learner's sees the DMP's state too). Evaluation,
+      `sea-jax eval`, `render` and the benchmarks run the policy in it.
   """
 
   init: Callable[[jax.Array], Any]
@@ -70,6 +80,7 @@ class Trainer(NamedTuple):
   env_steps: Callable[[Any], int]
   mesh: Mesh
   config: Any
+  policy_env: Callable[[Env, Any], Env] = same_env
 
 
 def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
@@ -98,12 +109,15 @@ def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
 
 
 def task_spec_evaluation(eval_env: Env, make_policy: Callable[..., Policy], num_episodes: int,
-                         seed: int) -> Callable[[Any], dict[str, jax.Array]]:
+                         seed: int, policy_env: Callable[[Env, Any], Env] = same_env
+                         ) -> Callable[[Any], dict[str, jax.Array]]:
   """`evaluate_params(params) -> metrics`: TASK_SPEC's evaluation (`evaluation_metrics`) of the
-  deterministic `make_policy(params)` on `num_episodes` episodes of `eval_env` from `seed`."""
+  deterministic `make_policy(params)` on `num_episodes` episodes of `eval_env` from `seed`,
+  in `policy_env(eval_env, params)` (see `Trainer.policy_env`)."""
   def evaluate_params(params):
     policy = evaluation.obs_policy(make_policy(params, deterministic=True))
-    return evaluation_metrics(evaluation.evaluate(eval_env, policy, num_episodes=num_episodes,
+    env = policy_env(eval_env, params)
+    return evaluation_metrics(evaluation.evaluate(env, policy, num_episodes=num_episodes,
                                                   seed=seed))
   return evaluate_params
 

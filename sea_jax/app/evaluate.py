@@ -98,11 +98,11 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
   classical_env = session.classical_env(spec.env)
   classical_fn = evaluation.state_policy(baselines.make_classical_policy(classical_env))
   learned = jax.jit(lambda p: evaluation.evaluate(
-      setup.eval_env, setup.policy_fn(p), num_episodes=episodes))(loaded.params)
+      setup.policy_env(p), setup.policy_fn(p), num_episodes=episodes))(loaded.params)
   classical = jax.jit(lambda: evaluation.evaluate(
       classical_env, classical_fn, num_episodes=episodes))()
   rec_learned = jax.jit(lambda p: evaluation.record_episode(
-      setup.eval_env, setup.policy_fn(p), episode=episode))(loaded.params)
+      setup.policy_env(p), setup.policy_fn(p), episode=episode))(loaded.params)
   rec_classical = jax.jit(lambda: evaluation.record_episode(
       classical_env, classical_fn, episode=episode))()
   summary = {
@@ -186,8 +186,9 @@ def record_run(run_dir: os.PathLike | str, policy: str = "learned",
 
   if policy == "learned":
     loaded = load_policy(run_dir, checkpoint, fallback, notify)
-    env, setup = loaded.setup.eval_env, loaded.setup
-    record = jax.jit(lambda p: evaluation.record_episode(env, setup.policy_fn(p),
+    setup = loaded.setup
+    env = setup.policy_env(loaded.params)
+    record = jax.jit(lambda p: evaluation.record_episode(setup.policy_env(p), setup.policy_fn(p),
                                                          episode=episode))(loaded.params)
     label, task = f"checkpoint {loaded.meta['chunk']}", loaded.spec.task
   else:

@@ -144,13 +144,7 @@ def eval_schedule(spec: RunSpec) -> tuple[int, int]:
   and `eval_seed` (TASK_SPEC's 256 episodes from its fixed seed by default), or the run option
   `eval_episodes` (`--eval-episodes`) where it is set."""
   agent = spec.agent
-  # MERGE: the next three lines are the fallback for a DDPGConfig without `eval_episodes`
-  # (whose `eval_seed` is not TASK_SPEC's); with the shared base config they become
-  # `episodes, seed = agent.eval_episodes, agent.eval_seed`.
-  if not hasattr(agent, "eval_episodes"):
-    episodes, seed = evaluation.EVAL_EPISODES, evaluation.EVAL_SEED
-  else:
-    episodes, seed = agent.eval_episodes, agent.eval_seed
+  episodes, seed = agent.eval_episodes, agent.eval_seed  # every agent's (agents.base.RunConfig)
   return int(spec.options.get("eval_episodes") or episodes), int(seed)
 
 
@@ -198,8 +192,13 @@ class Setup:
     return self.trainer.policy_params(state)
 
   def policy_fn(self, params: Any) -> evaluation.PolicyFn:
-    """The deterministic learned policy as an `evaluation.PolicyFn`."""
+    """The deterministic learned policy as an `evaluation.PolicyFn` (it acts in
+    `policy_env(params)`)."""
     return evaluation.obs_policy(self.trainer.make_policy(params, deterministic=True))
+
+  def policy_env(self, params: Any) -> Any:
+    """The task's full-length env as the learned policy sees it (`Trainer.policy_env`)."""
+    return self.trainer.policy_env(self.eval_env, params)
 
 
 def make_setup(spec: RunSpec) -> Setup:
@@ -428,7 +427,7 @@ class TrainSession:
     ckpt_every = spec.options.get("checkpoint_every")
     episodes, seed = eval_schedule(spec)
     evaluate_fn = loop.task_spec_evaluation(setup.eval_env, setup.trainer.make_policy, episodes,
-                                            seed)
+                                            seed, setup.trainer.policy_env)
     reporter = Reporter(self.console, spec.agent.num_timesteps, steps)
     writer = None
     saved = {"chunk": chunk, "metrics_size": runs.metrics_size(run_dir)}
