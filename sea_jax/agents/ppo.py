@@ -83,6 +83,9 @@ Params = Any
 AXIS = parallel.AXIS
 DISTRIBUTIONS = ("tanh_normal", "normal")
 LR_SCHEDULES = ("none", "adaptive_kl")
+OBJECTIVES = ("clipped", "kl_penalty")
+NO_CLIP = 1e9
+"""The probability ratio's clip range that leaves it unclipped (the KL-penalty objective)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,7 +141,16 @@ class PPOConfig(base.RunConfig):
   gae_lambda: float = 0.95
   """GAE's lambda, in [0, 1]."""
   clipping_epsilon: float = 0.2
-  """Clip range of the probability ratio in the surrogate objective, > 0."""
+  """Clip range of the probability ratio in the surrogate objective, > 0 (`objective='clipped'`)."""
+  objective: str = "clipped"
+  """'clipped' (PPO's clipped surrogate, Schulman et al. 2017 sec. 3; Brax's) or 'kl_penalty'
+  (their sec. 4, what the source paper ran: `L = E[r A] - beta KL(pi_old, pi)`, the ratio
+  unclipped, with `beta` adapted after every iteration: halved where the rollout's measured KL is
+  below `kl_target / 1.5`, doubled where above `1.5 kl_target`)."""
+  kl_target: float = 0.01
+  """d_targ of the KL-penalty objective (Schulman et al. tried 0.003-0.03)."""
+  kl_beta: float = 1.0
+  """Initial beta of the KL-penalty objective (the paper's 1; the schedule adapts it)."""
   vf_loss_coefficient: float = 0.5
   """Weight of the value loss."""
   reward_scaling: float = 1.0
@@ -174,7 +186,7 @@ class PPOConfig(base.RunConfig):
       raise ValueError(f"num_envs: got {self.num_envs}, must be divisible by num_minibatches "
                        f"({self.num_minibatches})")
     for name in ("learning_rate", "clipping_epsilon", "init_noise_std", "reward_scaling",
-                 "desired_kl"):
+                 "desired_kl", "kl_target", "kl_beta"):
       validate.real(name, getattr(self, name), low=0, low_open=True)
     for name in ("entropy_cost", "vf_loss_coefficient"):
       validate.real(name, getattr(self, name), low=0)
@@ -183,6 +195,7 @@ class PPOConfig(base.RunConfig):
     validate.real("gae_lambda", self.gae_lambda, low=0, high=1)
     validate.choice("activation", self.activation, tuple(networks.ACTIVATIONS))
     validate.choice("learning_rate_schedule", self.learning_rate_schedule, LR_SCHEDULES)
+    validate.choice("objective", self.objective, OBJECTIVES)
     validate.choice("distribution", self.distribution, DISTRIBUTIONS)
     for name in ("policy_hidden_sizes", "value_hidden_sizes"):
       validate.sizes(name, getattr(self, name))
@@ -230,6 +243,8 @@ class TrainState:
     env_state: `[num_envs]` wrapped env state (episode counters, auto-reset keys and episode
       metrics of Brax's wrappers inside `info`).
     rng: `[2]` key of the run.
+    kl_beta: `[]` float32 beta of the KL-penalty objective (its initial value, unused, under
+      the clipped one).
     iterations: `[]` int32 training iterations done (env steps: times
       `config.env_steps_per_iteration`).
   """
@@ -239,6 +254,7 @@ class TrainState:
   normalizer: running_statistics.RunningStatisticsState
   env_state: EnvState
   rng: jax.Array
+  kl_beta: jax.Array
   iterations: jax.Array
 
 
@@ -246,7 +262,7 @@ def _state_specs() -> TrainState:
   """Partition specs of `TrainState` (a pytree prefix): what is sharded along `AXIS`."""
   rep = P()
   return TrainState(params=rep, opt_state=rep, normalizer=rep, env_state=P(AXIS), rng=rep,
-                    iterations=rep)
+                    kl_beta=rep, iterations=rep)
 
 
 # --------------------------------------------------------------------------------------------
@@ -289,6 +305,40 @@ def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
   if config.max_grad_norm is None:
     return adam
   return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
+
+
+def adapt_kl_beta(beta: jax.Array, kl: jax.Array, target: float) -> jax.Array:
+  """Schulman et al. 2017, sec. 4: `beta / 2` where `kl < target / 1.5`, `beta * 2` where
+  `kl > 1.5 target`, else `beta` (elementwise, jittable)."""
+  return jnp.where(kl < target / 1.5, beta / 2, jnp.where(kl > 1.5 * target, beta * 2, beta))
+
+
+def kl_penalty_loss(params: ppo_losses.PPONetworkParams, normalizer_params: Any,
+                    data: brax_types.Transition, rng: jax.Array, beta: jax.Array,
+                    ppo_network: ppo_networks.PPONetworks, **kwargs: Any
+                    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+  """PPO's KL-penalty loss: Brax's `compute_ppo_loss` with the ratio unclipped (its surrogate is
+  then `E[r A]`), plus `beta KL(pi_old, pi)` (the KL from the rollout's distribution to the
+  current one, mean over the minibatch `[B, T]`).
+
+  Args:
+    params, normalizer_params, data, rng: as `compute_ppo_loss`.
+    beta: `[]` the penalty's weight.
+    ppo_network: Brax's PPO networks.
+    **kwargs: `compute_ppo_loss`'s settings (its `clipping_epsilon` is replaced by `NO_CLIP`).
+
+  Returns:
+    `(loss, metrics)`: `compute_ppo_loss`'s metrics plus `kl_penalty` (the mean KL(pi_old, pi)).
+  """
+  kwargs = {**kwargs, "clipping_epsilon": NO_CLIP}
+  loss, metrics = ppo_losses.compute_ppo_loss(params, normalizer_params, data, rng,
+                                              ppo_network=ppo_network, **kwargs)
+  dist = ppo_network.parametric_action_distribution
+  logits = ppo_network.policy_network.apply(normalizer_params, params.policy, data.observation)
+  old = dist.create_dist(data.extras["policy_extras"]["distribution_params"])
+  kl = jnp.mean(old.kl_divergence(dist.create_dist(logits)))
+  metrics = {**metrics, "kl_penalty": kl}
+  return loss + beta * kl, metrics
 
 
 def stagger(env_state: EnvState, rng: jax.Array, episode_length: int, action_repeat: int
@@ -343,12 +393,16 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
   nets = make_networks(config, env.observation_size, env.action_size)
   inference_fn = ppo_networks.make_inference_fn(nets)
   optimizer = make_optimizer(config)
-  loss_fn = functools.partial(
-      ppo_losses.compute_ppo_loss, ppo_network=nets, entropy_cost=config.entropy_cost,
-      discounting=config.discounting, reward_scaling=config.reward_scaling,
-      gae_lambda=config.gae_lambda, clipping_epsilon=config.clipping_epsilon,
-      normalize_advantage=config.normalize_advantage,
+  loss_settings = dict(
+      ppo_network=nets, entropy_cost=config.entropy_cost, discounting=config.discounting,
+      reward_scaling=config.reward_scaling, gae_lambda=config.gae_lambda,
+      clipping_epsilon=config.clipping_epsilon, normalize_advantage=config.normalize_advantage,
       vf_coefficient=config.vf_loss_coefficient)
+  kl_penalty = config.objective == "kl_penalty"
+  if kl_penalty:
+    loss_fn = functools.partial(kl_penalty_loss, **loss_settings)
+  else:  # the beta argument is unused
+    loss_fn = lambda p, n, d, r, beta: ppo_losses.compute_ppo_loss(p, n, d, r, **loss_settings)
   loss_and_pgrad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
   adaptive_kl = config.learning_rate_schedule == "adaptive_kl"
 
@@ -363,17 +417,19 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
                           config.action_repeat)
     normalizer = running_statistics.init_state(jnp.zeros((env.observation_size,), jnp.float32))
     return TrainState(params=params, opt_state=optimizer.init(params), normalizer=normalizer,
-                      env_state=env_state, rng=k_run, iterations=jnp.zeros((), jnp.int32))
+                      env_state=env_state, rng=k_run,
+                      kl_beta=jnp.asarray(config.kl_beta, jnp.float32),
+                      iterations=jnp.zeros((), jnp.int32))
 
   # ---------------------------------------------------------------- one SGD pass
-  def sgd_pass(carry, rng, data, normalizer):
+  def sgd_pass(carry, rng, data, normalizer, beta):
     opt_state, params = carry
     k_perm, k_loss = jax.random.split(rng)
 
     def minibatch_step(carry, inputs):
       opt_state, params = carry
       minibatch, key = inputs
-      (_, metrics), grads = loss_and_pgrad(params, normalizer, minibatch, key)  # grads pmean'd
+      (_, metrics), grads = loss_and_pgrad(params, normalizer, minibatch, key, beta)  # pmean'd
       if adaptive_kl:
         kl_mean = jax.lax.pmean(metrics["kl_mean"], AXIS)
         opt_state, metrics["learning_rate"] = ppo_optimizer.adaptive_kl_learning_rate(
@@ -407,7 +463,7 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     normalizer = ts.normalizer if adaptive_kl else update_normalizer(ts.normalizer)
     keys = jax.random.split(base.device_rng(k_sgd), config.num_updates_per_batch)
     (opt_state, params), loss_metrics = jax.lax.scan(
-        functools.partial(sgd_pass, data=data, normalizer=normalizer),
+        functools.partial(sgd_pass, data=data, normalizer=normalizer, beta=ts.kl_beta),
         (ts.opt_state, ts.params), keys)
     if adaptive_kl:
       normalizer = update_normalizer(normalizer)
@@ -416,9 +472,17 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     extras = data.extras["state_extras"]
     ended = extras["episode_done"]
     episode_sums = {k: jnp.sum(v * ended) for k, v in extras["episode_metrics"].items()}
+    kl_beta = ts.kl_beta
+    if kl_penalty:  # d: the KL after the update, the last pass's minibatches, over devices
+      kl = jax.lax.pmean(jnp.mean(loss_metrics["kl_penalty"][-1]), AXIS)
+      kl_beta = adapt_kl_beta(ts.kl_beta, kl, config.kl_target)
+    loss_metrics = jax.tree.map(jnp.mean, loss_metrics)
+    if kl_penalty:
+      loss_metrics["kl_beta"] = kl_beta
     ts = ts.replace(params=params, opt_state=opt_state, normalizer=normalizer,
-                    env_state=env_state, rng=rng, iterations=ts.iterations + 1)
-    return ts, {"loss": jax.tree.map(jnp.mean, loss_metrics), "episodes": episode_sums,
+                    env_state=env_state, rng=rng, kl_beta=kl_beta,
+                    iterations=ts.iterations + 1)
+    return ts, {"loss": loss_metrics, "episodes": episode_sums,
                 "num_episodes": jnp.sum(ended)}
 
   def local_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -501,6 +565,10 @@ def train_brax(
     Brax's `(make_policy, params, metrics)`, params `(normalizer, policy, value)`.
   """
   from brax.training.agents.ppo import train as brax_ppo  # heavy; only this entry point needs it
+
+  if config.objective != "clipped":
+    raise ValueError(f"objective: got {config.objective!r}; Brax's ppo.train has only the "
+                     "'clipped' objective (train() runs both)")
 
   start = time.monotonic()
   eval_env = eval_env or loop.full_length_env(env)
