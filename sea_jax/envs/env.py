@@ -31,7 +31,9 @@ Actions (`[3]` in [-1, 1]; NaN becomes 0, values outside are clipped, both count
   robot controllers take position commands. The internal controller uses the nominal (not the
   randomized) model, as a real one would.
 
-Episode: TASK_SPEC's `seed` and `reach` tasks. The env never ends an episode at the time limit
+Episode: TASK_SPEC's `seed` and `reach` tasks; its v2 `insert` contact task is
+`sea_jax.envs.insert.InsertEnv`, a subclass (`sea_jax.envs.make.make_env(config)` picks the class
+for `config.task`). The env never ends an episode at the time limit
 itself (Brax's `EpisodeWrapper` does, marking it as truncation); it ends one when the physics state
 stops being finite or a speed exceeds `max_speed` (a numerical blow-up, which MJX would turn into
 NaN and native MuJoCo would silently reset): the previous, finite state is kept, the step's reward
@@ -43,7 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -56,10 +58,12 @@ from sea_jax.control import classical
 
 from sea_jax.sim import dynamics, model as model_lib
 
-TASKS = ("seed", "reach")
+TASKS = ("seed", "reach", "insert")
 ACTION_MODES = ("torque", "position")
 REWARDS = ("shaped", "paper")
 BACKENDS = ("mjx", "fused")
+CONTACT_TASKS = ("insert",)
+"""Tasks with contacts, which only MJX simulates (their default backend)."""
 
 # The reach box B of TASK_SPEC: uniform starts and goals in [-pi, pi] x [-pi/2, pi/2]^2.
 REACH_HALF_WIDTH = np.array([math.pi, math.pi / 2, math.pi / 2])
@@ -68,7 +72,7 @@ SEED_GOAL = np.zeros(3)
 # Position mode: a in [-1, 1]^3 maps to q_ref = POSITION_RANGE * a, 25% wider than B, so that goals
 # at B's edges (the base yaw at +-pi) need |a| = 0.8, not a saturated squashing function.
 POSITION_RANGE = 1.25 * REACH_HALF_WIDTH
-TASK_EPISODE_LENGTH = {"seed": 700, "reach": 500}
+TASK_EPISODE_LENGTH = {"seed": 700, "reach": 500, "insert": 300}
 # TASK_SPEC's success test at the last control step.
 SUCCESS_ANGLE = 0.05  # rad, max_i |wrap(q_i - g_i)|
 SUCCESS_SPEED = 0.25  # rad/s, max_i |q_i'|
@@ -114,18 +118,75 @@ class RewardScales:
 
 
 @dataclasses.dataclass(frozen=True)
+class InsertRewardScales:
+  """Scales of the `insert` task's shaped reward, `sum_k scale_k * raw_k` (each raw term bounded
+  and logged as `metrics['reward/<term>']`; see `sea_jax.envs.insert`)."""
+
+  distance: float = -2.0
+  """Raw: distance of the sphere's centre from the hole's target point, m (at most ~0.2 here)."""
+  precision: float = 1.0
+  """Raw: `exp(-distance^2 / 0.03^2)` in (0, 1]."""
+  velocity: float = -0.2
+  """Raw: `tanh(||q'||^2 / 4)` in [0, 1)."""
+  force: float = -1.0
+  """Raw: `tanh(f / 100 N)` of the control step's peak contact normal force `f`."""
+  torque: float = -0.05
+  """Raw: mean squared motor torque over the torque limit, in [0, 1]."""
+  success: float = 1.0
+  """Raw: 1 while the insert success test holds."""
+
+
+@dataclasses.dataclass(frozen=True)
+class InsertConfig:
+  """Settings of the `insert` task (used when `task='insert'`; see `sea_jax.envs.insert`)."""
+
+  fixture: model_lib.InsertFixture = dataclasses.field(default_factory=model_lib.InsertFixture)
+  """The sphere and the block with its hole (geometry, friction, optional wrist force sensor)."""
+  offset_range: float = 0.02
+  """Per episode the hole is displaced by an offset uniform in [-offset_range, offset_range] in x
+  and in y, m (never observed)."""
+  start_height: float = 0.1
+  """The episode starts at rest with the sphere's centre this high above the nominal hole's
+  mouth, m."""
+  success_depth: float = 0.03
+  """Success: at the last control step the sphere's centre is at least this far below the block's
+  top face, m (and inside the hole, at rest, gently)."""
+  max_contact_force: float = 100.0
+  """Success: every contact normal force on the sphere during the episode stays below this, N."""
+  reward_scales: InsertRewardScales = dataclasses.field(default_factory=InsertRewardScales)
+  """Scales of the insert task's shaped reward."""
+
+  def __post_init__(self):
+    if not isinstance(self.fixture, model_lib.InsertFixture):
+      raise ValueError(f"fixture: got {type(self.fixture).__name__}, expected "
+                       "sea_jax.sim.model.InsertFixture")
+    if not 0 <= self.offset_range < self.fixture.hole_half_width + self.fixture.wall_thickness:
+      raise ValueError(f"offset_range: got {self.offset_range!r}, must be >= 0 m and smaller "
+                       "than the block's half-width (hole_half_width + wall_thickness)")
+    for name in ("start_height", "success_depth", "max_contact_force"):
+      if not getattr(self, name) > 0:
+        raise ValueError(f"{name}: got {getattr(self, name)!r}, must be > 0")
+    if not self.success_depth < self.fixture.hole_depth:
+      raise ValueError(f"success_depth: got {self.success_depth!r}, must be less than the hole's "
+                       f"depth ({self.fixture.hole_depth} m)")
+
+
+@dataclasses.dataclass(frozen=True)
 class EnvConfig:
   """Static settings of the SEA env, validated on construction."""
 
   task: str = "reach"
-  """`seed` (TASK_SPEC's fixed task of the paper) or `reach` (random starts and goals)."""
+  """`seed` (TASK_SPEC's fixed task of the paper), `reach` (random starts and goals) or `insert`
+  (TASK_SPEC v2: a sphere into a hole displaced by an unknown offset; contacts, MJX)."""
   action_mode: str = "position"
   """`position` (link-angle references to an internal PD with gravity compensation) or `torque`."""
   reward: str = "shaped"
   """`shaped` (bounded, see RewardScales) or `paper` (the source paper's distance penalty)."""
-  backend: str = "fused"
+  backend: Optional[str] = None
   """Physics backend: `fused` (elementwise JAX compiled from the same MjModel, the fast default on
-  CPU, see sea_jax.sim.fused) or `mjx` (the reference, and the general path for any MJCF)."""
+  CPU, see sea_jax.sim.fused) or `mjx` (the reference, and the general path for any MJCF). None:
+  the task's default, `mjx` for tasks with contacts (`insert`), which `fused` refuses, else
+  `fused`."""
   arm: model_lib.ArmConfig = dataclasses.field(default_factory=model_lib.ArmConfig)
   """Physical parameters of the arm."""
   substeps: int = 10
@@ -142,6 +203,8 @@ class EnvConfig:
   """Any joint speed above this (rad/s) counts as a numerical blow-up and ends the episode."""
   blowup_penalty: float = -10.0
   """Reward of the step on which the physics blew up."""
+  insert: InsertConfig = dataclasses.field(default_factory=InsertConfig)
+  """Settings of the `insert` task (ignored by the other tasks)."""
 
   def __post_init__(self):
     def choice(name, allowed):
@@ -152,7 +215,11 @@ class EnvConfig:
     choice("task", TASKS)
     choice("action_mode", ACTION_MODES)
     choice("reward", REWARDS)
-    choice("backend", BACKENDS)
+    if self.backend is not None:
+      choice("backend", BACKENDS)
+    if self.task in CONTACT_TASKS and self.physics_backend == "fused":
+      raise ValueError(f"backend: got 'fused' for task {self.task!r}, whose contacts the fused "
+                       "backend does not simulate; allowed 'mjx' (or None)")
     if not isinstance(self.substeps, int) or self.substeps < 1:
       raise ValueError(f"substeps: got {self.substeps!r}, must be an integer >= 1")
     if self.episode_length is not None and (
@@ -163,6 +230,15 @@ class EnvConfig:
         raise ValueError(f"{name}: got {getattr(self, name)}, must be > 0")
     if not isinstance(self.arm, model_lib.ArmConfig):
       raise ValueError(f"arm: got {type(self.arm).__name__}, expected sea_jax.sim.model.ArmConfig")
+    if not isinstance(self.insert, InsertConfig):
+      raise ValueError(f"insert: got {type(self.insert).__name__}, expected InsertConfig")
+
+  @property
+  def physics_backend(self) -> str:
+    """The backend in use: `backend`, or the task's default where it is None."""
+    if self.backend is not None:
+      return self.backend
+    return "mjx" if self.task in CONTACT_TASKS else "fused"
 
   @property
   def horizon(self) -> int:
@@ -204,6 +280,14 @@ class SeaSystem:
         rotor_damping=f(m.dof_damping[idx.theta_dof]), link_damping=f(m.dof_damping[idx.q_dof]))
 
 
+class Outcome(NamedTuple):
+  """An episode's outcome by its task's success test (`SeaEnv.final_outcome`)."""
+
+  success: jax.Array  # [] bool, TASK_SPEC's success test of the task
+  final_error: jax.Array  # [] the task's final error (seed, reach: rad; insert: m)
+  peak_contact_force: jax.Array  # [] largest contact normal force over the episode, N
+
+
 class _Backend:
   """The physics backend: `mjx` or `fused`, both with MJX's `put_model`/`make_data`/`step`."""
 
@@ -239,16 +323,22 @@ class SeaEnv(Env):
     sys: the randomizable physical parameters (`SeaSystem`).
   """
 
+  tasks: tuple[str, ...] = tuple(t for t in TASKS if t not in CONTACT_TASKS)
+  """The tasks this class runs (`sea_jax.envs.make.make_env` picks the class for a task)."""
+
   def __init__(self, config: EnvConfig | None = None):
     self.config = config = config or EnvConfig()
-    self.mj_model = model_lib.make_model(config.arm)
+    if config.task not in self.tasks:
+      raise ValueError(f"task: got {config.task!r}, {type(self).__name__} runs {self.tasks}; "
+                       "sea_jax.envs.make.make_env(config) builds the env of any task")
+    self.mj_model = self.make_mj_model(config)
     self.index = model_lib.ArmIndex.from_model(self.mj_model)
     self.sys = SeaSystem.from_model(self.mj_model, config.arm)
     self.spring_law = config.arm.spring_law()
     self._linear = np.array([k == "linear" for k in self.spring_law.kind])
     self.geometry = model_lib.arm_geometry(self.mj_model)
     self.gains = classical.PDGains(kp=config.kp, kd=config.kd)
-    self._backend = _Backend(config.backend, self.mj_model)
+    self._backend = _Backend(config.physics_backend, self.mj_model)
     self._half_width = jnp.asarray(REACH_HALF_WIDTH, float)
     self._position_range = jnp.asarray(POSITION_RANGE, float)
     self._torque_limit = float(config.arm.torque_limit)
@@ -264,7 +354,32 @@ class SeaEnv(Env):
 
   @property
   def backend(self) -> str:
-    return self.config.backend
+    return self.config.physics_backend
+
+  def make_mj_model(self, config: EnvConfig) -> mujoco.MjModel:
+    """The task's compiled MuJoCo model (a hook: a task with a fixture adds it here)."""
+    return model_lib.make_model(config.arm)
+
+  def physics_step(self, physics, data):
+    """One physics step of the backend (a hook: a task may also record per-step quantities in
+    `data`, e.g. the insert task's peak contact force)."""
+    return self._backend.module.step(physics, data)
+
+  def final_outcome(self, state: State) -> "Outcome":
+    """TASK_SPEC's outcome of an episode that ended in `state` (its last control step).
+
+    Args:
+      state: an unbatched state.
+
+    Returns:
+      The success test, the final error (here max_i |wrap(q_i - g_i)|, rad) and the episode's
+      peak contact force (0: no contacts).
+    """
+    js = self.joint_state(state.pipeline_state)
+    goal = state.info["goal"]
+    return Outcome(success=success(js["q"], js["qvel"], goal),
+                   final_error=jnp.max(jnp.abs(wrap_error(js["q"], goal))),
+                   peak_contact_force=jnp.zeros((), js["q"].dtype))
 
   @property
   def dt(self) -> float:
@@ -331,7 +446,7 @@ class SeaEnv(Env):
         qfrc = (jnp.zeros_like(data.qvel).at[idx.q_dof].set(tau_s)
                 .at[idx.theta_dof].set(-tau_s))
         data = data.replace(qfrc_applied=qfrc)
-      data = self._backend.module.step(physics, data)
+      data = self.physics_step(physics, data)
       return data, ctrl
 
     data, ctrls = jax.lax.scan(substep, state.pipeline_state, None, length=cfg.substeps)

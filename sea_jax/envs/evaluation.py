@@ -17,7 +17,6 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import State
 
-from sea_jax.envs import env as env_lib
 
 EVAL_SEED = 20240611
 """TASK_SPEC's fixed evaluation seed (the keys of the 256 evaluation episodes derive from it)."""
@@ -40,12 +39,13 @@ def state_policy(policy) -> PolicyFn:
 class EvalResult(NamedTuple):
   """Outcome of `evaluate` (arrays over episodes)."""
 
-  success: jax.Array  # [E] TASK_SPEC success at the last control step
-  final_error: jax.Array  # [E] max_i |wrap(q_i - g_i)| at the last step, rad
+  success: jax.Array  # [E] the task's TASK_SPEC success test (`env.final_outcome`)
+  final_error: jax.Array  # [E] the task's final error: max_i |wrap(q_i - g_i)|, rad (insert: m)
   final_speed: jax.Array  # [E] max_i |q_i'| at the last step, rad/s
   episode_return: jax.Array  # [E]
   peak_torque: jax.Array  # [E] max |tau_m| over the episode, Nm
   blowups: jax.Array  # [E] 1 where the physics blew up
+  peak_contact_force: jax.Array | None = None  # [E] max contact normal force over the episode, N
 
   @property
   def success_rate(self) -> jax.Array:
@@ -65,6 +65,9 @@ class EvalResult(NamedTuple):
         "peak_torque_max": float(np.max(np.asarray(self.peak_torque))),
         "blowups": float(np.sum(np.asarray(self.blowups))),
         "episodes": int(err.shape[0]),
+        **({} if self.peak_contact_force is None else {
+            "peak_contact_force_median": float(np.median(np.asarray(self.peak_contact_force))),
+            "peak_contact_force_max": float(np.max(np.asarray(self.peak_contact_force)))}),
     }
 
 
@@ -79,10 +82,10 @@ def evaluate(env, policy_fn: PolicyFn, num_episodes: int = EVAL_EPISODES,
 
   Pure and jittable (jit it at the call site with `env` and `policy_fn` closed over). The episode
   ends at `env.episode_length` control steps; an env that blew up keeps its last finite state and
-  counts as a failure.
+  counts as a failure. The task's own success test scores it (`env.final_outcome`).
 
   Args:
-    env: an unwrapped `SeaEnv`.
+    env: an unwrapped `SeaEnv` (any task, e.g. from `sea_jax.envs.make.make_env`).
     policy_fn: `policy_fn(state, rng) -> action`, unbatched.
     num_episodes: episodes, each with its own start and goal.
     seed: evaluation seed.
@@ -109,11 +112,12 @@ def evaluate(env, policy_fn: PolicyFn, num_episodes: int = EVAL_EPISODES,
   init = (state, zeros, zeros, jnp.zeros(num_episodes, bool))
   (state, ret, peak, dead), _ = jax.lax.scan(body, init, jnp.arange(env.episode_length))
   js = jax.vmap(env.joint_state)(state.pipeline_state)
-  ok = env_lib.success(js["q"], js["qvel"], state.info["goal"]) & ~dead
-  err = jnp.max(jnp.abs(env_lib.wrap_error(js["q"], state.info["goal"])), axis=-1)
+  outcome = jax.vmap(env.final_outcome)(state)
   speed = jnp.max(jnp.abs(js["qvel"]), axis=-1)
-  return EvalResult(success=ok, final_error=err, final_speed=speed, episode_return=ret,
-                    peak_torque=peak, blowups=dead.astype(jnp.float32))
+  return EvalResult(success=outcome.success & ~dead, final_error=outcome.final_error,
+                    final_speed=speed, episode_return=ret, peak_torque=peak,
+                    blowups=dead.astype(jnp.float32),
+                    peak_contact_force=outcome.peak_contact_force)
 
 
 def record_episode(env, policy_fn: PolicyFn, episode: int = 0,
@@ -129,7 +133,8 @@ def record_episode(env, policy_fn: PolicyFn, episode: int = 0,
   Returns:
     Dict of `[T + 1, ...]` arrays: `time` s, `q`, `theta`, `qvel`, `thetavel` `[T+1, 3]`,
     `spring_torque`, `motor_torque` `[T+1, 3]` Nm, `goal` `[3]`, `reward` `[T+1]`, and `qpos`
-    `[T+1, nq]` for rendering.
+    `[T+1, nq]` for rendering (and `mocap_pos` `[T+1, nmocap, 3]` where the model has mocap
+    bodies, e.g. the insert task's displaced block).
   """
   key = evaluation_keys(episode + 1, seed)[episode]
   state = env.reset(key)
@@ -140,7 +145,8 @@ def record_episode(env, policy_fn: PolicyFn, episode: int = 0,
     return {"time": s.pipeline_state.time, "q": js["q"], "theta": js["theta"],
             "qvel": js["qvel"], "thetavel": js["thetavel"],
             "spring_torque": env.spring_torques(s.pipeline_state),
-            "motor_torque": s.info["ctrl"], "reward": s.reward, "qpos": s.pipeline_state.qpos}
+            "motor_torque": s.info["ctrl"], "reward": s.reward, "qpos": s.pipeline_state.qpos,
+            **({"mocap_pos": s.pipeline_state.mocap_pos} if env.mj_model.nmocap else {})}
 
   def body(s, t):
     s = env.step(s, policy_fn(s, jax.random.fold_in(act_key, t)))

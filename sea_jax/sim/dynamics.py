@@ -400,21 +400,45 @@ def potential_energy(geom: ArmGeometry, q: jax.Array) -> jax.Array:
     geom: the arm's geometry.
     q: `[n]` link angles.
   """
+  pos, rot = _body_frames(geom, q)
+  u = 0.0
+  for b in range(1, len(geom.parent)):
+    com = pos[b] + rot[b] @ geom.body_ipos[b]
+    u = u - geom.body_mass[b] * jnp.dot(geom.gravity, com)
+  return u
+
+
+def _body_frames(geom: ArmGeometry, q: jax.Array) -> tuple[list, list]:
+  """Per body, the world position `[3]` and rotation `[3, 3]` of its frame at link angles `q`."""
   pos = [None] * len(geom.parent)
   rot = [None] * len(geom.parent)
-  u = 0.0
   for b, p in enumerate(geom.parent):  # tree order: parents come first
     if b == 0:
-      pos[0], rot[0] = jnp.zeros(3), jnp.eye(3)
+      pos[0], rot[0] = jnp.zeros(3, q.dtype), jnp.eye(3, dtype=q.dtype)
       continue
     R = rot[p] @ geom.body_rot[b]
     if geom.joint_slot[b] >= 0:
       R = R @ _axis_angle(geom.axis[b], q[geom.joint_slot[b]])
     pos[b] = pos[p] + rot[p] @ geom.body_pos[b]
     rot[b] = R
-    com = pos[b] + R @ geom.body_ipos[b]
-    u = u - geom.body_mass[b] * jnp.dot(geom.gravity, com)
-  return u
+  return pos, rot
+
+
+def body_position(geom: ArmGeometry, q: jax.Array, body: int) -> jax.Array:
+  """Forward kinematics: the world position of body `body`'s frame at link angles `q`, m.
+
+  Rotor angles do not enter (rotor bodies end their branch), so this is the kinematics of the
+  link chain alone, as a robot computes its tool position from its joint encoders.
+
+  Args:
+    geom: the arm's geometry.
+    q: `[n]` link angles.
+    body: body id (static), e.g. `mj_name2id(m, mjOBJ_BODY, name)`.
+
+  Returns:
+    `[3]` position. A mocap body is at its model position here, not its `mocap_pos`.
+  """
+  return _body_frames(geom, q)[0][body]
 
 
 def gravity_torque(geom: ArmGeometry, q: jax.Array) -> jax.Array:

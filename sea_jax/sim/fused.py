@@ -639,6 +639,13 @@ def _validate(m: mujoco.MjModel) -> None:
       _refuse(f"polynomial joint damping (dof {i})")
     if m.dof_frictionloss[i] > 0 and not (constraint_off or dsbl(D.mjDSBL_FRICTIONLOSS)):
       _refuse(f"joint friction loss (dof {i}, frictionloss {m.dof_frictionloss[i]})")
+  # Contacts first: a model with contacts is refused for them, whatever else it has.
+  if not (constraint_off or dsbl(D.mjDSBL_CONTACT)):
+    pair = _could_collide(m)
+    if pair is not None:
+      g1, g2 = (_name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in pair)
+      _refuse(f"contact (geoms '{g1}' and '{g2}' could collide; set their contype/conaffinity "
+              "to 0 or disable contacts with <flag contact=\"disable\"/>)")
   for b in range(m.nbody):
     if m.body_mocapid[b] >= 0:
       _refuse(f"mocap body (body '{_name(m, mujoco.mjtObj.mjOBJ_BODY, b)}')")
@@ -646,12 +653,6 @@ def _validate(m: mujoco.MjModel) -> None:
       _refuse(f"gravity compensation (body '{_name(m, mujoco.mjtObj.mjOBJ_BODY, b)}')")
   if m.neq and not (constraint_off or dsbl(D.mjDSBL_EQUALITY)):
     _refuse(f"equality constraint ({m.neq}, first '{_name(m, mujoco.mjtObj.mjOBJ_EQUALITY, 0)}')")
-  if not (constraint_off or dsbl(D.mjDSBL_CONTACT)):
-    pair = _could_collide(m)
-    if pair is not None:
-      g1, g2 = (_name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in pair)
-      _refuse(f"contact (geoms '{g1}' and '{g2}' could collide; set their contype/conaffinity "
-              "to 0 or disable contacts with <flag contact=\"disable\"/>)")
   for name in ("nflex", "nplugin"):
     if getattr(m, name):
       _refuse(f"{name[1:]} ({name}={getattr(m, name)})")  # flex, plugin

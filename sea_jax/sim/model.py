@@ -3,6 +3,11 @@
 `ArmConfig` holds every physical parameter of TASK_SPEC's "seed" preset; `make_model(arm)` loads
 `xml/sea_arm.xml` and overrides them through `mujoco.MjSpec`, so that nothing needs editing in XML.
 Body, joint, tendon and actuator ids are looked up by name (`ArmIndex`), never hard-coded.
+
+`make_model(arm, fixture=InsertFixture())` is the variant of TASK_SPEC's v2 `insert` task: a sphere
+at the upper link's tip and a block with a square hole (`InsertFixture`, `add_insert_fixture`), the
+only pair of things in the model that collide. Without a fixture the model is the arm alone, exactly
+as before (a test compares the compiled models bit for bit).
 """
 
 from __future__ import annotations
@@ -93,12 +98,157 @@ class ArmConfig:
     return dynamics.SpringLaw.create(self.stiffness, self.spring_kind, self.spring_param)
 
 
-def make_model(arm: ArmConfig | None = None, xml: str | None = None) -> mujoco.MjModel:
+BALL_BODY = "ball"
+BALL_GEOM = "ball"
+BLOCK_BODY = "block"
+FIXTURE_GEOMS = ("hole_floor", "wall_px", "wall_nx", "wall_py", "wall_ny")
+"""The block's collision boxes: the floor plate under the hole and the four walls around it."""
+WRIST_SITE = "wrist"
+WRIST_SENSOR = "wrist_force"
+CONTACT_MODES = ("pairs", "filter")
+# contype/conaffinity bit of the `filter` mode: the sphere has contype 2, the block conaffinity 2,
+# and every other geom 0 and 0, so only sphere-block pairs pass MuJoCo's filter.
+_CONTACT_BIT = 2
+
+
+@dataclasses.dataclass(frozen=True)
+class InsertFixture:
+  """Geometry of TASK_SPEC's `insert` fixture: a sphere on the arm and a block with a square hole.
+
+  The block is a mocap body (`BLOCK_BODY`) whose frame is the nominal hole axis at floor level, so a
+  task displaces the hole per episode by setting `mocap_pos`, without rebuilding the model. Lengths
+  in m, masses in kg. MuJoCo's default soft contacts (`solref`, `solimp`), condim 3.
+  """
+
+  sphere_radius: float = 0.02
+  """Radius of the sphere at the upper link's tip (its centre on the link's axis, 1 m from the
+  elbow, where the `tip` site's height puts it)."""
+  sphere_mass: float = 0.1
+  """Mass of the sphere (a solid ball: inertia 2/5 m r^2); part of the nominal model."""
+  hole_half_width: float = 0.026
+  """Half-width of the square hole (0.026: 6 mm more than the sphere's radius on each side)."""
+  hole_depth: float = 0.06
+  """Depth of the hole below the block's top face."""
+  top_height: float = 0.5
+  """Height of the block's top face above the world origin (z)."""
+  hole_xy: tuple[float, float] = (1.3, 0.0)
+  """Nominal position of the hole's axis, (x, y)."""
+  wall_thickness: float = 0.06
+  """Thickness of the walls around the hole (the flat top face around it is this wide)."""
+  plate_thickness: float = 0.02
+  """Thickness of the floor plate under the hole."""
+  friction: float = 1.0
+  """Sliding friction coefficient of the sphere-block contacts."""
+  contacts: str = "pairs"
+  """How only the sphere and the block collide: `pairs` (explicit MJCF contact pairs, one per box;
+  every geom's contype/conaffinity 0) or `filter` (contype/conaffinity bits: MuJoCo's broad phase
+  finds the same pairs)."""
+  wrist_sensor: bool = False
+  """Add a 3-axis MuJoCo `force` sensor (`WRIST_SENSOR`) at the sphere's centre (`WRIST_SITE`): the
+  force between the sphere and the upper link, in the link's frame, N."""
+
+  def __post_init__(self):
+    for name in ("sphere_radius", "sphere_mass", "hole_depth", "wall_thickness",
+                 "plate_thickness"):
+      v = getattr(self, name)
+      if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"{name}: got {v!r}, must be > 0")
+    if not self.hole_half_width > self.sphere_radius:
+      raise ValueError(f"hole_half_width: got {self.hole_half_width!r}, must be larger than "
+                       f"sphere_radius ({self.sphere_radius}) for the sphere to fit")
+    if not self.top_height - self.hole_depth - self.plate_thickness > 0:
+      raise ValueError(f"top_height: got {self.top_height!r}, the block (hole_depth + "
+                       f"plate_thickness = {self.hole_depth + self.plate_thickness}) must stand "
+                       "above z = 0")
+    if len(self.hole_xy) != 2 or not np.all(np.isfinite(self.hole_xy)):
+      raise ValueError(f"hole_xy: got {self.hole_xy!r}, expected two finite numbers")
+    if not self.friction >= 0:
+      raise ValueError(f"friction: got {self.friction!r}, must be >= 0")
+    if self.contacts not in CONTACT_MODES:
+      raise ValueError(f"contacts: got {self.contacts!r}, allowed {CONTACT_MODES}")
+
+  @property
+  def clearance(self) -> float:
+    """Gap between the sphere and a wall when the sphere is centred in the hole, m."""
+    return self.hole_half_width - self.sphere_radius
+
+  def boxes(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The block's collision boxes in the block frame: name -> (centre `[3]`, half-sizes `[3]`)."""
+    w, t, d = self.hole_half_width, self.wall_thickness, self.hole_depth
+    z_wall = self.top_height - d / 2
+    outer = w + t
+    plate = self.plate_thickness
+    return {
+        "hole_floor": (np.array([0.0, 0.0, self.top_height - d - plate / 2]),
+                       np.array([outer, outer, plate / 2])),
+        "wall_px": (np.array([w + t / 2, 0.0, z_wall]), np.array([t / 2, outer, d / 2])),
+        "wall_nx": (np.array([-w - t / 2, 0.0, z_wall]), np.array([t / 2, outer, d / 2])),
+        "wall_py": (np.array([0.0, w + t / 2, z_wall]), np.array([w, t / 2, d / 2])),
+        "wall_ny": (np.array([0.0, -w - t / 2, z_wall]), np.array([w, t / 2, d / 2])),
+    }
+
+
+def add_insert_fixture(spec: mujoco.MjSpec, fixture: InsertFixture) -> mujoco.MjSpec:
+  """Adds the `insert` task's sphere and block to the arm's spec (in place; returns it).
+
+  The sphere is a body (`BALL_BODY`) welded to the upper link; its geom (`BALL_GEOM`) and the
+  block's five boxes (`FIXTURE_GEOMS`) are the only geoms that collide, with each other only.
+  Contacts are enabled (the arm's MJCF disables them).
+
+  Args:
+    spec: the arm's spec (`make_spec` without a fixture).
+    fixture: the geometry.
+  """
+  spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+  pairs = fixture.contacts == "pairs"
+  bit = 0 if pairs else _CONTACT_BIT
+  friction = [fixture.friction, 0.005, 0.0001]  # MuJoCo's default torsional and rolling friction
+
+  upper = spec.body(LINK_BODIES[-1])
+  tip_height = float(spec.site("tip").pos[2])
+  r, m = fixture.sphere_radius, fixture.sphere_mass
+  ball = upper.add_body(name=BALL_BODY, pos=[0.0, 0.0, tip_height], mass=m,
+                        inertia=[0.4 * m * r * r] * 3, explicitinertial=True)
+  ball.add_geom(name=BALL_GEOM, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0.0, 0.0],
+                contype=bit, conaffinity=0, condim=3, friction=friction,
+                rgba=[0.85, 0.2, 0.2, 1.0], group=1)
+  ball.add_site(name=WRIST_SITE, pos=[0.0, 0.0, 0.0], size=[0.005, 0.0, 0.0], group=4)
+  # Visual only: joins the end of the upper link's capsule (5 cm off its axis) to the sphere.
+  upper.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.012, 0.0, 0.0],
+                 fromto=[0.0, -0.05, tip_height, 0.0, 0.0, tip_height], contype=0, conaffinity=0,
+                 rgba=[0.25, 0.65, 0.35, 1.0], group=1)
+
+  hx, hy = fixture.hole_xy
+  block = spec.worldbody.add_body(name=BLOCK_BODY, pos=[hx, hy, 0.0], mocap=True)
+  for name, (centre, half) in fixture.boxes().items():
+    block.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=centre.tolist(),
+                   size=half.tolist(), contype=0, conaffinity=bit, condim=3, friction=friction,
+                   rgba=[0.55, 0.5, 0.45, 1.0], group=1)
+  # Visual only: the pedestal from the floor up to the plate.
+  floor_z, plate_bottom = -0.05, fixture.top_height - fixture.hole_depth - fixture.plate_thickness
+  outer = fixture.hole_half_width + fixture.wall_thickness
+  block.add_geom(name="pedestal", type=mujoco.mjtGeom.mjGEOM_BOX,
+                 pos=[0.0, 0.0, (floor_z + plate_bottom) / 2],
+                 size=[0.8 * outer, 0.8 * outer, (plate_bottom - floor_z) / 2],
+                 contype=0, conaffinity=0, rgba=[0.4, 0.37, 0.33, 1.0], group=1)
+  if pairs:
+    for name in FIXTURE_GEOMS:
+      spec.add_pair(geomname1=BALL_GEOM, geomname2=name, condim=3,
+                    friction=[fixture.friction, fixture.friction, 0.005, 0.0001, 0.0001])
+  if fixture.wrist_sensor:
+    spec.add_sensor(name=WRIST_SENSOR, type=mujoco.mjtSensor.mjSENS_FORCE,
+                    objtype=mujoco.mjtObj.mjOBJ_SITE, objname=WRIST_SITE)
+  return spec
+
+
+def make_model(arm: ArmConfig | None = None, xml: str | None = None,
+               fixture: InsertFixture | None = None) -> mujoco.MjModel:
   """Compiles the SEA arm with the given physical parameters (see `make_spec`)."""
-  return make_spec(arm, xml).compile()
+  return make_spec(arm, xml, fixture).compile()
 
 
-def make_spec(arm: ArmConfig | None = None, xml: str | None = None) -> mujoco.MjSpec:
+def make_spec(arm: ArmConfig | None = None, xml: str | None = None,
+              fixture: InsertFixture | None = None) -> mujoco.MjSpec:
   """The SEA arm's `mujoco.MjSpec` with the given physical parameters, for further editing.
 
   Linear springs are the MJCF fixed tendons' stiffness. A joint with a nonlinear spring law gets
@@ -108,6 +258,7 @@ def make_spec(arm: ArmConfig | None = None, xml: str | None = None) -> mujoco.Mj
   Args:
     arm: physical parameters; defaults to the seed preset.
     xml: path of an MJCF file with the same names; defaults to `xml/sea_arm.xml`.
+    fixture: the `insert` task's sphere and block (`add_insert_fixture`); None: the arm alone.
 
   Returns:
     The spec; `.compile()` gives the model.
@@ -129,6 +280,8 @@ def make_spec(arm: ArmConfig | None = None, xml: str | None = None) -> mujoco.Mj
     tendon.springlength = [0.0, 0.0]
     act = spec.actuator(ACTUATORS[i])
     act.ctrlrange = [-arm.torque_limit, arm.torque_limit]
+  if fixture is not None:
+    add_insert_fixture(spec, fixture)
   return spec
 
 
