@@ -104,6 +104,9 @@ def solve_ik(geom: dynamics.ArmGeometry, body: int, target: jax.Array, q_init: j
   return jax.lax.scan(newton, jnp.asarray(q_init, float), None, length=iterations)[0]
 
 
+_solve_ik_jit = jax.jit(solve_ik, static_argnames=("body", "iterations"))
+
+
 def success(tip: jax.Array, qvel: jax.Array, hole_xy: jax.Array, peak_force: jax.Array,
             config: env_lib.InsertConfig) -> jax.Array:
   """The insert task's success test (module docstring) at an episode's last control step.
@@ -230,8 +233,8 @@ class InsertEnv(env_lib.SeaEnv):
 
   def inverse_kinematics(self, target, q_init) -> np.ndarray:
     """Host: `[3]` link angles that put the sphere's centre at `target` `[3]` (from `q_init`)."""
-    return np.asarray(solve_ik(self.geometry, self.ball_body, jnp.asarray(target, float),
-                               jnp.asarray(q_init, float), iterations=20))
+    return np.asarray(_solve_ik_jit(self.geometry, self.ball_body, jnp.asarray(target, float),
+                                    jnp.asarray(q_init, float), iterations=20))
 
   def hole_xy(self, data) -> jax.Array:
     """`[2]` the (displaced) hole's axis, from the block's mocap position, m."""

@@ -205,7 +205,9 @@ def add_insert_fixture(spec: mujoco.MjSpec, fixture: InsertFixture) -> mujoco.Mj
   friction = [fixture.friction, 0.005, 0.0001]  # MuJoCo's default torsional and rolling friction
 
   upper = spec.body(LINK_BODIES[-1])
-  tip_height = float(spec.site("tip").pos[2])
+  tip = spec.site("tip")
+  tip_height = float(tip.pos[2])
+  tip.group = 4  # hidden in renders: the sphere is the tip here
   r, m = fixture.sphere_radius, fixture.sphere_mass
   ball = upper.add_body(name=BALL_BODY, pos=[0.0, 0.0, tip_height], mass=m,
                         inertia=[0.4 * m * r * r] * 3, explicitinertial=True)
@@ -213,9 +215,14 @@ def add_insert_fixture(spec: mujoco.MjSpec, fixture: InsertFixture) -> mujoco.Mj
                 contype=bit, conaffinity=0, condim=3, friction=friction,
                 rgba=[0.85, 0.2, 0.2, 1.0], group=1)
   ball.add_site(name=WRIST_SITE, pos=[0.0, 0.0, 0.0], size=[0.005, 0.0, 0.0], group=4)
-  # Visual only: joins the end of the upper link's capsule (5 cm off its axis) to the sphere.
+  # Visual only (massless, no contact): the upper link's capsule (4 cm thick, 5 cm off its axis)
+  # ends 12 cm short of the tip, so that it does not seem to pierce the block, and a thin rod
+  # joins it to the sphere.
+  capsule = upper.first_geom()
+  end = tip_height - 0.12
+  capsule.fromto = [0.0, -0.05, 0.0, 0.0, -0.05, end]
   upper.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.012, 0.0, 0.0],
-                 fromto=[0.0, -0.05, tip_height, 0.0, 0.0, tip_height], contype=0, conaffinity=0,
+                 fromto=[0.0, -0.05, end, 0.0, 0.0, tip_height - r], contype=0, conaffinity=0,
                  rgba=[0.25, 0.65, 0.35, 1.0], group=1)
 
   hx, hy = fixture.hole_xy
@@ -235,6 +242,10 @@ def add_insert_fixture(spec: mujoco.MjSpec, fixture: InsertFixture) -> mujoco.Mj
     for name in FIXTURE_GEOMS:
       spec.add_pair(geomname1=BALL_GEOM, geomname2=name, condim=3,
                     friction=[fixture.friction, fixture.friction, 0.005, 0.0001, 0.0001])
+  # Contact points and force arrows at the sphere's scale (MuJoCo sizes them by the whole arm's).
+  spec.visual.scale.contactwidth = 0.03
+  spec.visual.scale.contactheight = 0.01
+  spec.visual.scale.forcewidth = 0.012
   if fixture.wrist_sensor:
     spec.add_sensor(name=WRIST_SENSOR, type=mujoco.mjtSensor.mjSENS_FORCE,
                     objtype=mujoco.mjtObj.mjOBJ_SITE, objname=WRIST_SITE)

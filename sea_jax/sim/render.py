@@ -3,7 +3,9 @@
 `render_frames(mj_model, qpos)` replays a recorded trajectory (`qpos [T, nq]`, e.g. from
 `sea_jax.envs.evaluation.record_episode`) through `mujoco.mj_forward` and renders each pose with
 `mujoco.Renderer`; the MJCF brings the floor, the two lights and the colours (rotors orange,
-links blue and green). A translucent green sphere marks where the arm's tip is at the goal.
+links blue and green). A translucent green sphere marks where the arm's tip is at the goal. On a
+model with contacts (the `insert` task's: the red sphere and the grey block) the frames show
+MuJoCo's contact points and force arrows, and `mocap_pos` places the (displaced) block.
 
 Headless rendering needs an OpenGL backend, which MuJoCo reads from `MUJOCO_GL`. Importing this
 module changes nothing; making a renderer (`make_renderer`, `FrameRenderer`, `render_frames`) on a
@@ -44,6 +46,10 @@ class Camera:
   distance: float = 5.6
   azimuth: float = 120.0
   elevation: float = -12.0
+
+
+INSERT_CAMERA = Camera(lookat=(1.3, 0.0, 0.5), distance=0.5, azimuth=200.0, elevation=-35.0)
+"""A close view of the insert task's block, sphere and contacts."""
 
 
 def choose_gl_backend() -> str:
@@ -109,12 +115,15 @@ def backend_problem() -> Optional[str]:
 
 
 def goal_tip_position(mj_model: mujoco.MjModel, goal: Sequence[float]) -> np.ndarray:
-  """`[3]` world position of the arm's `tip` site with the links (and motors) at `goal`."""
+  """`[3]` world position of the arm's tip with the links (and motors) at `goal`: the `tip`
+  site, or the centre of the insert task's sphere where the model has one."""
   idx = model_lib.ArmIndex.from_model(mj_model)
   data = mujoco.MjData(mj_model)
   data.qpos[idx.q_qpos] = goal
   data.qpos[idx.theta_qpos] = goal
   mujoco.mj_kinematics(mj_model, data)
+  if mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, model_lib.BALL_BODY) >= 0:
+    return data.body(model_lib.BALL_BODY).xpos.copy()
   return data.site("tip").xpos.copy()
 
 
@@ -140,15 +149,23 @@ class FrameRenderer:
     self._renderer = make_renderer(mj_model, width, height)
     self._goal: Optional[tuple[float, ...]] = None
     self._marker: Optional[np.ndarray] = None
+    self.option = mujoco.MjvOption()
+    if not mj_model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+      self.option.flags[mujoco.mjtVisFlag.mjVIS_CONTACTPOINT] = True
+      self.option.flags[mujoco.mjtVisFlag.mjVIS_CONTACTFORCE] = True
 
-  def frame(self, qpos: np.ndarray, goal: Optional[Sequence[float]] = None) -> np.ndarray:
-    """`[height, width, 3]` uint8 image of the arm at `qpos` `[nq]`, with the goal marked."""
+  def frame(self, qpos: np.ndarray, goal: Optional[Sequence[float]] = None,
+            mocap_pos: Optional[np.ndarray] = None) -> np.ndarray:
+    """`[height, width, 3]` uint8 image of the arm at `qpos` `[nq]`, with the goal marked, mocap
+    bodies at `mocap_pos` `[nmocap, 3]` (default: their model positions) and any contacts."""
     if goal is not None and tuple(goal) != self._goal:
       self._goal = tuple(float(g) for g in goal)
       self._marker = goal_tip_position(self.model, self._goal)
     self.data.qpos[:] = qpos
+    if mocap_pos is not None:
+      self.data.mocap_pos[:] = mocap_pos
     mujoco.mj_forward(self.model, self.data)
-    self._renderer.update_scene(self.data, camera=self.camera)
+    self._renderer.update_scene(self.data, camera=self.camera, scene_option=self.option)
     if goal is not None:
       _add_sphere(self._renderer.scene, self._marker, 0.07, GOAL_RGBA)
     return self._renderer.render()
@@ -165,7 +182,8 @@ class FrameRenderer:
 
 def render_frames(mj_model: mujoco.MjModel, qpos: np.ndarray, width: int = 480,
                   height: int = 360, goal: Optional[Sequence[float]] = None,
-                  camera: Camera = Camera()) -> np.ndarray:
+                  camera: Camera = Camera(), mocap_pos: Optional[np.ndarray] = None
+                  ) -> np.ndarray:
   """Renders each row of `qpos` as one RGB frame.
 
   Not pure (OpenGL), deterministic for a given backend.
@@ -176,6 +194,8 @@ def render_frames(mj_model: mujoco.MjModel, qpos: np.ndarray, width: int = 480,
     width, height: frame size in pixels.
     goal: `[3]` goal link angles; a sphere marks the tip's goal position. None: no marker.
     camera: the view.
+    mocap_pos: `[T, nmocap, 3]` positions of the mocap bodies per frame (the insert task's
+      block, from `evaluation.record_episode`), or None: their model positions.
 
   Returns:
     `[T, height, width, 3]` uint8 frames.
@@ -189,7 +209,7 @@ def render_frames(mj_model: mujoco.MjModel, qpos: np.ndarray, width: int = 480,
   frames = np.empty((qpos.shape[0], height, width, 3), np.uint8)
   with FrameRenderer(mj_model, width, height, camera) as renderer:
     for i, q in enumerate(qpos):
-      frames[i] = renderer.frame(q, goal)
+      frames[i] = renderer.frame(q, goal, None if mocap_pos is None else mocap_pos[i])
   return frames
 
 
