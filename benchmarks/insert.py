@@ -22,6 +22,11 @@ load average is recorded.
 
     python benchmarks/insert.py                                  # calibration, ~offset 2 and 4 cm
     python benchmarks/insert.py --no-calibrate --speed --experiments
+    python benchmarks/insert.py --no-calibrate --learners        # a tiny chunk of every learner
+
+Learners (`--learners`): PPO, SAC, DDPG and TD3, each built by its own `make_trainer` on the
+unchanged `InsertEnv` (position mode), run one tiny training chunk and one evaluation (TASK_SPEC's
+success test of the task, on 2 episodes): that they run, and their metrics are finite.
 """
 
 from __future__ import annotations
@@ -88,6 +93,8 @@ class InsertBenchConfig:
   """Length of one timing window, s."""
   repeats: int = 2
   """Timing windows per measurement; the best is reported."""
+  learners: bool = False
+  """Run one tiny training chunk and evaluation of each learner on the insert env."""
   out: str = "benchmarks/results/insert.json"
   """Where the JSON results go (written at the end; a failed run leaves the old file)."""
 
@@ -226,6 +233,50 @@ def bench_mjx(m: mujoco.MjModel, n: int, cfg: InsertBenchConfig) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
+# Learners.
+# ---------------------------------------------------------------------------------------------
+
+TINY_LEARNERS = {
+    "ppo": dict(num_envs=8, unroll_length=4, num_minibatches=2, num_updates_per_batch=1,
+                iterations_per_chunk=1, policy_hidden_sizes=(16,), value_hidden_sizes=(16,),
+                eval_episodes=2),
+    "sac": dict(num_envs=8, steps_per_chunk=4, grad_updates_per_step=1, batch_size=16,
+                replay_size=1024, min_replay_size=16, hidden_sizes=(16,), eval_episodes=2),
+    "ddpg": dict(num_envs=8, steps_per_chunk=4, warmup_steps=16, replay_size=1024, batch_size=16,
+                 actor_hidden_sizes=(16,), critic_hidden_sizes=(16,), num_eval_envs=2),
+    "td3": dict(num_envs=8, steps_per_chunk=4, warmup_steps=16, replay_size=1024, batch_size=16,
+                actor_hidden_sizes=(16,), critic_hidden_sizes=(16,), num_eval_envs=2),
+}
+"""Tiny settings: plumbing, not learning."""
+
+
+def run_learner(algo: str) -> dict:
+  """One tiny chunk and one evaluation of `algo` on the insert env, via its `make_trainer`."""
+  from sea_jax.agents import registry  # noqa: PLC0415
+
+  entry = registry.ALGOS[algo]
+  module, config_cls = entry.load()
+  config = config_cls(**{**TINY_LEARNERS[algo], **dict(entry.fixed)})
+  env = insert.InsertEnv()
+  trainer = module.make_trainer(config, env)
+  t0 = time.perf_counter()
+  state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+  chunk = jax.jit(trainer.chunk).lower(state).compile()
+  compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  state, metrics = jax.block_until_ready(chunk(state))
+  chunk_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  evaluated = jax.device_get(jax.jit(trainer.evaluate_params)(trainer.policy_params(state)))
+  eval_s = time.perf_counter() - t0
+  metrics = {k: float(v) for k, v in {**jax.device_get(metrics), **evaluated}.items()}
+  return {"algo": algo, "finite": all(np.isfinite(v) for v in metrics.values()),
+          "env_steps": float(trainer.env_steps(state)), "compile_s": compile_s, "chunk_s": chunk_s,
+          "eval_with_compile_s": eval_s, "eval_success": metrics.get("eval/episode_success"),
+          "metrics": metrics, "load_average": os.getloadavg()}
+
+
+# ---------------------------------------------------------------------------------------------
 # Main.
 # ---------------------------------------------------------------------------------------------
 
@@ -287,6 +338,15 @@ def main(cfg: InsertBenchConfig) -> None:
         print(f"  mjx {name:32s} {r['physics_steps_per_s'] / 1e3:8.1f} k/s (compile "
               f"{r['compile_s']:.1f} s, load {os.getloadavg()[0]:.1f})", flush=True)
       result["experiments"] = exp
+  if cfg.learners:
+    rows = []
+    for algo in TINY_LEARNERS:
+      r = run_learner(algo)
+      rows.append(r)
+      print(f"{algo:5s} on insert: finite {r['finite']}, {r['env_steps']:.0f} env steps, compile "
+            f"{r['compile_s']:.1f} s, chunk {r['chunk_s']:.2f} s, evaluation "
+            f"{r['eval_with_compile_s']:.1f} s (load {r['load_average'][0]:.1f})", flush=True)
+    result["learners"] = rows
   result["load_average_end"] = os.getloadavg()
   os.makedirs(os.path.dirname(cfg.out) or ".", exist_ok=True)
   old = {}

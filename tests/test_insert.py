@@ -236,8 +236,9 @@ def test_success_test_on_hand_made_states(env):
       # inside, 4 cm below the top face, at rest, gentle
       "inside": (_state_at(env, [*axis, 0.46], off), True),
       "inside, 3.1 cm deep": (_state_at(env, [*axis, 0.469], off), True),
-      # on the rim: the sphere sits on the hole's edge, only 1.3 cm below the top face
-      "on the rim": (_state_at(env, [axis[0] + 0.026, axis[1], 0.487], off), False),
+      # jammed on the rim: resting on the hole's edge, its centre 1.5 cm inside the edge and
+      # sqrt(2^2 - 1.5^2) = 1.32 cm above the top face (inside the hole's square, not deep)
+      "on the rim": (_state_at(env, [axis[0] + 0.011, axis[1], 0.5132], off), False),
       "not deep enough": (_state_at(env, [*axis, 0.475], off), False),
       "on the top face": (_state_at(env, [axis[0] + 0.05, axis[1], 0.52], off), False),
       "too much force": (_state_at(env, [*axis, 0.46], off, peak=120.0), False),
@@ -299,7 +300,9 @@ def test_step_records_contact_forces_and_is_stable(env):
   action = env.goal_q / jnp.asarray(env_lib.POSITION_RANGE)
   s1 = step(state, action)
   s2 = step(s1, action)
-  assert step._cache_size() == 1
+  compiled = step._cache_size()
+  step(s2, action)
+  assert step._cache_size() == compiled  # a step's output feeds the next without a new trace
   for s in (s1, s2):
     assert np.all(np.isfinite(s.obs)) and s.obs.shape == (25,)
     assert np.isfinite(float(s.reward))
@@ -322,3 +325,26 @@ def test_step_records_contact_forces_and_is_stable(env):
     mujoco.mj_step(m, d)
     native_peak = max(native_peak, contact.native_normal_forces(m, d).max(initial=0.0))
   assert ud1[0] == pytest.approx(native_peak, rel=0.05)
+
+
+def test_render_shows_the_block_and_the_contacts(env):
+  from sea_jax.sim import render
+  problem = render.backend_problem()
+  if problem:
+    pytest.skip(problem)
+  m = env.mj_model
+  q = env.inverse_kinematics(np.array([1.3, 0.0, 0.516]), env.start_q)  # 4 mm into the rim
+  qpos = np.zeros(m.nq)
+  qpos[env.index.q_qpos] = q
+  qpos[env.index.theta_qpos] = q
+  rim = np.array([[1.32, 0.015, 0.0]])  # the hole displaced so that the sphere sits on its rim
+  away = np.array([[1.8, 0.6, 0.0]])
+  with render.FrameRenderer(m, 96, 72, render.INSERT_CAMERA) as r:
+    frames = {"rim": r.frame(qpos, None, rim), "away": r.frame(qpos, None, away)}
+    r.option.flags[mujoco.mjtVisFlag.mjVIS_CONTACTPOINT] = False
+    r.option.flags[mujoco.mjtVisFlag.mjVIS_CONTACTFORCE] = False
+    plain = {"rim": r.frame(qpos, None, rim), "away": r.frame(qpos, None, away)}
+  assert np.abs(frames["rim"].astype(int) - frames["away"]).sum() > 0  # the block moved
+  # Contact points and force arrows are drawn where the sphere touches, and only there.
+  assert np.any(frames["rim"] != plain["rim"])
+  np.testing.assert_array_equal(frames["away"], plain["away"])

@@ -2,6 +2,8 @@
 
 Modules:
   `env`: `SeaEnv`, `EnvConfig`, the success test (`success`, `wrap_error`) and task constants.
+  `insert`: `InsertEnv`, TASK_SPEC v2's `insert` contact task, its success test and baselines.
+  `make`: `make_env(config)`, the env class of any task.
   `evaluation`: TASK_SPEC's evaluation (256 episodes, fixed seed) and recorded episodes.
   `wrappers`: Brax's training wrappers with a fresh auto-reset.
   `randomization`: domain randomization in Brax's signature.
@@ -10,6 +12,6 @@ Modules:
     `sea_jax/Reach-v1` and `sea_jax/Seed-v1`).
 """
 
-from sea_jax.envs import baselines, env, evaluation, randomization, wrappers
+from sea_jax.envs import baselines, env, evaluation, insert, make, randomization, wrappers
 
-__all__ = ["baselines", "env", "evaluation", "randomization", "wrappers"]
+__all__ = ["baselines", "env", "evaluation", "insert", "make", "randomization", "wrappers"]
