@@ -89,6 +89,8 @@ class InsertBenchConfig:
   """Measure each MJX setting of MJX_EXPERIMENTS (at experiment_envs)."""
   experiment_envs: int = 1024
   """num_envs of the experiments."""
+  variants: tuple[str, ...] = tuple(MJX_EXPERIMENTS)
+  """Which MJX_EXPERIMENTS to measure (each compiles anew: minutes on a busy 2-core machine)."""
   seconds: float = 1.0
   """Length of one timing window, s."""
   repeats: int = 2
@@ -102,6 +104,9 @@ class InsertBenchConfig:
     bad = [p for p in self.policies if p not in POLICIES]
     if bad:
       raise ValueError(f"policies: got {bad}, allowed {POLICIES}")
+    bad = [v for v in self.variants if v not in MJX_EXPERIMENTS]
+    if bad:
+      raise ValueError(f"variants: got {bad}, allowed {tuple(MJX_EXPERIMENTS)}")
     if self.episodes < 1 or any(n < 1 for n in self.num_envs) or self.experiment_envs < 1:
       raise ValueError("episodes, num_envs, experiment_envs: each must be >= 1")
 
@@ -286,6 +291,20 @@ def main(cfg: InsertBenchConfig) -> None:
   from rich.table import Table  # noqa: PLC0415
 
   console = Console(width=120)
+
+  def save():
+    """Writes what is measured so far (a run stopped midway keeps it); parts not run this time
+    keep their previous results."""
+    os.makedirs(os.path.dirname(cfg.out) or ".", exist_ok=True)
+    old = {}
+    if os.path.exists(cfg.out):
+      with open(cfg.out) as f:
+        old = json.load(f)
+    tmp = cfg.out + ".tmp"
+    with open(tmp, "w") as f:
+      json.dump({**old, **result, "load_average_now": os.getloadavg()}, f, indent=1, default=float)
+    os.replace(tmp, cfg.out)
+
   result = {"benchmark": "insert", "date": datetime.datetime.now().isoformat(timespec="seconds"),
             "machine": throughput.machine_info(), "load_average_start": os.getloadavg(),
             "config": dataclasses.asdict(cfg)}
@@ -295,6 +314,8 @@ def main(cfg: InsertBenchConfig) -> None:
       for policy in cfg.policies:
         r = calibrate_one(offset, cfg.half_width, policy, cfg.episodes)
         rows.append(r)
+        result["calibration"] = rows
+        save()
         print(f"{policy:8s} offset +-{offset * 100:.1f} cm: success {r['success_rate']:.3f}, "
               f"peak force median {r['peak_contact_force_median']:.1f} N max "
               f"{r['peak_contact_force_max']:.1f} N (run {r['run_s']:.1f} s, compile "
@@ -324,6 +345,8 @@ def main(cfg: InsertBenchConfig) -> None:
           rows.append({"backend": backend, "num_envs": n, **r,
                        "ratio_vs_native": r["physics_steps_per_s"] / native[n],
                        "load_average": os.getloadavg()})
+          result["speed"] = rows
+          save()
           print(f"{backend:6s} {n:5d} envs: {r['physics_steps_per_s'] / 1e3:8.1f} k physics "
                 f"steps/s (x{rows[-1]['ratio_vs_native']:.2f} native, compile "
                 f"{r['compile_s']:.1f} s, load {os.getloadavg()[0]:.1f})", flush=True)
@@ -331,10 +354,13 @@ def main(cfg: InsertBenchConfig) -> None:
     if cfg.experiments:
       n = cfg.experiment_envs
       exp = []
-      for name, settings in MJX_EXPERIMENTS.items():
+      for name in cfg.variants:
+        settings = MJX_EXPERIMENTS[name]
         r = bench_mjx(insert_model(settings), n, cfg)
         exp.append({"variant": name, "settings": settings, "num_envs": n, **r,
                     "load_average": os.getloadavg()})
+        result["experiments"] = exp
+        save()
         print(f"  mjx {name:32s} {r['physics_steps_per_s'] / 1e3:8.1f} k/s (compile "
               f"{r['compile_s']:.1f} s, load {os.getloadavg()[0]:.1f})", flush=True)
       result["experiments"] = exp
@@ -343,22 +369,14 @@ def main(cfg: InsertBenchConfig) -> None:
     for algo in TINY_LEARNERS:
       r = run_learner(algo)
       rows.append(r)
+      result["learners"] = rows
+      save()
       print(f"{algo:5s} on insert: finite {r['finite']}, {r['env_steps']:.0f} env steps, compile "
             f"{r['compile_s']:.1f} s, chunk {r['chunk_s']:.2f} s, evaluation "
             f"{r['eval_with_compile_s']:.1f} s (load {r['load_average'][0]:.1f})", flush=True)
     result["learners"] = rows
   result["load_average_end"] = os.getloadavg()
-  os.makedirs(os.path.dirname(cfg.out) or ".", exist_ok=True)
-  old = {}
-  if os.path.exists(cfg.out):
-    with open(cfg.out) as f:
-      old = json.load(f)
-  # Parts not run this time keep their previous results.
-  merged = {**old, **result}
-  tmp = cfg.out + ".tmp"
-  with open(tmp, "w") as f:
-    json.dump(merged, f, indent=1, default=float)
-  os.replace(tmp, cfg.out)
+  save()
   console.print(f"wrote {cfg.out}")
 
 

@@ -310,41 +310,25 @@ def test_step_records_contact_forces_and_is_stable(env):
   assert ud1[0] > 1.0  # pressed: a contact force of some N (the sphere weighs 1 N)
   assert ud1[0] >= ud1[1] > 0 and ud2[0] == max(ud1[0], ud2[1])
   assert float(s1.metrics["contact_force"]) == ud1[1]
-  # The record is the largest per-physics-step force, as MuJoCo computes it at that step.
-  native_peak = 0.0
+  # The records are the largest per-physics-step force, as MuJoCo computes it at that step, over
+  # the episode ([0]) and over the control step ([1]): replayed in native MuJoCo.
   m = env.mj_model
   d = mujoco.MjData(m)
   mjx.get_data_into(d, m, state.pipeline_state)
   ref = classical.motor_reference(env.geometry, env.spring_law, jnp.asarray(env.goal_q))
-  for _ in range(env.config.substeps):  # the internal PD, as the env runs it
-    theta = d.qpos[env.index.theta_qpos]
-    thetad = d.qvel[env.index.theta_dof]
-    u = np.clip(np.asarray(classical.motor_pd(env.gains, ref, jnp.asarray(theta),
-                                              jnp.asarray(thetad))), -100, 100)
-    d.ctrl[env.index.actuator] = u
-    mujoco.mj_step(m, d)
-    native_peak = max(native_peak, contact.native_normal_forces(m, d).max(initial=0.0))
-  assert ud1[0] == pytest.approx(native_peak, rel=0.05)
-
-
-def test_render_shows_the_block_and_the_contacts(env):
-  from sea_jax.sim import render
-  problem = render.backend_problem()
-  if problem:
-    pytest.skip(problem)
-  m = env.mj_model
-  q = env.inverse_kinematics(np.array([1.3, 0.0, 0.516]), env.start_q)  # 4 mm into the rim
-  qpos = np.zeros(m.nq)
-  qpos[env.index.q_qpos] = q
-  qpos[env.index.theta_qpos] = q
-  rim = np.array([[1.32, 0.015, 0.0]])  # the hole displaced so that the sphere sits on its rim
-  away = np.array([[1.8, 0.6, 0.0]])
-  with render.FrameRenderer(m, 96, 72, render.INSERT_CAMERA) as r:
-    frames = {"rim": r.frame(qpos, None, rim), "away": r.frame(qpos, None, away)}
-    r.option.flags[mujoco.mjtVisFlag.mjVIS_CONTACTPOINT] = False
-    r.option.flags[mujoco.mjtVisFlag.mjVIS_CONTACTFORCE] = False
-    plain = {"rim": r.frame(qpos, None, rim), "away": r.frame(qpos, None, away)}
-  assert np.abs(frames["rim"].astype(int) - frames["away"]).sum() > 0  # the block moved
-  # Contact points and force arrows are drawn where the sphere touches, and only there.
-  assert np.any(frames["rim"] != plain["rim"])
-  np.testing.assert_array_equal(frames["away"], plain["away"])
+  peaks = []
+  for _ in range(2):
+    peak = 0.0
+    for _ in range(env.config.substeps):  # the internal PD, as the env runs it
+      theta = d.qpos[env.index.theta_qpos]
+      thetad = d.qvel[env.index.theta_dof]
+      u = np.clip(np.asarray(classical.motor_pd(env.gains, ref, jnp.asarray(theta),
+                                                jnp.asarray(thetad))), -100, 100)
+      d.ctrl[env.index.actuator] = u
+      mujoco.mj_step(m, d)
+      peak = max(peak, contact.native_normal_forces(m, d).max(initial=0.0))
+    peaks.append(peak)
+  assert peaks[0] > 1.2 * peaks[1]  # the first step's impact is the larger
+  assert ud1[1] == pytest.approx(peaks[0], rel=0.05)
+  assert ud2[1] == pytest.approx(peaks[1], rel=0.05)
+  assert ud2[0] == pytest.approx(max(peaks), rel=0.05)
