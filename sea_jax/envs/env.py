@@ -142,9 +142,11 @@ class InsertConfig:
 
   fixture: model_lib.InsertFixture = dataclasses.field(default_factory=model_lib.InsertFixture)
   """The sphere and the block with its hole (geometry, friction, optional wrist force sensor)."""
-  offset_range: float = 0.02
+  offset_range: float = 0.03
   """Per episode the hole is displaced by an offset uniform in [-offset_range, offset_range] in x
-  and in y, m (never observed)."""
+  and in y, m (never observed). Frozen at 3 cm: at TASK_SPEC's first 2 cm the scripted descent
+  onto the nominal hole still succeeded on 54% of the evaluation episodes (the rim guides the soft
+  arm in); see `sea_jax.envs.insert`."""
   start_height: float = 0.1
   """The episode starts at rest with the sphere's centre this high above the nominal hole's
   mouth, m."""

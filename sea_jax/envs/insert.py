@@ -12,7 +12,7 @@ measured baselines are in README's "The insert task"):
 | what | value |
 |---|---|
 | hole | square, half-width 2.6 cm (6 mm clearance around the sphere), 6 cm deep, top face at z = 0.5 m, nominal axis at (1.3, 0) m |
-| offset | per episode, uniform in [-2, 2] cm in x and in y (from the episode's key; never observed) |
+| offset | per episode, uniform in [-3, 3] cm in x and in y (from the episode's key; never observed); widened from TASK_SPEC's first +-2 cm, at which the scripted descent onto the nominal hole succeeded on 54% of the episodes |
 | start | at rest, the sphere's centre 10 cm above the nominal hole's mouth (inverse kinematics, elbow up; motors at the link angles) |
 | episode | 3 s = 300 control steps |
 
