@@ -332,3 +332,26 @@ def test_step_records_contact_forces_and_is_stable(env):
   assert ud1[1] == pytest.approx(peaks[0], rel=0.05)
   assert ud2[1] == pytest.approx(peaks[1], rel=0.05)
   assert ud2[0] == pytest.approx(max(peaks), rel=0.05)
+
+
+def test_render_shows_the_block_and_the_contacts(env):
+  from sea_jax.sim import render
+  problem = render.backend_problem()
+  if problem:
+    pytest.skip(problem)
+  m = env.mj_model
+  q = env.inverse_kinematics(np.array([1.3, 0.0, 0.516]), env.start_q)  # 4 mm into the rim
+  qpos = np.zeros(m.nq)
+  qpos[env.index.q_qpos] = q
+  qpos[env.index.theta_qpos] = q
+  rim = np.array([[1.32, 0.015, 0.0]])  # the hole displaced so that the sphere sits on its rim
+  away = np.array([[1.8, 0.6, 0.0]])
+  with render.FrameRenderer(m, 96, 72, render.INSERT_CAMERA) as r:
+    frames = {"rim": r.frame(qpos, None, rim), "away": r.frame(qpos, None, away)}
+    r.option.flags[mujoco.mjtVisFlag.mjVIS_CONTACTPOINT] = False
+    r.option.flags[mujoco.mjtVisFlag.mjVIS_CONTACTFORCE] = False
+    plain = {"rim": r.frame(qpos, None, rim), "away": r.frame(qpos, None, away)}
+  assert np.abs(frames["rim"].astype(int) - frames["away"]).sum() > 0  # the block moved
+  # Contact points and force arrows are drawn where the sphere touches, and only there.
+  assert np.any(frames["rim"] != plain["rim"])
+  np.testing.assert_array_equal(frames["away"], plain["away"])
