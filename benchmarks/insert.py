@@ -97,6 +97,8 @@ class InsertBenchConfig:
   """Timing windows per measurement; the best is reported."""
   learners: bool = False
   """Run one tiny training chunk and evaluation of each learner on the insert env."""
+  algos: tuple[str, ...] = ("ppo", "sac", "ddpg", "td3")
+  """Learners of `--learners`."""
   out: str = "benchmarks/results/insert.json"
   """Where the JSON results go (written at the end; a failed run leaves the old file)."""
 
@@ -366,7 +368,7 @@ def main(cfg: InsertBenchConfig) -> None:
       result["experiments"] = exp
   if cfg.learners:
     rows = []
-    for algo in TINY_LEARNERS:
+    for algo in cfg.algos:
       r = run_learner(algo)
       rows.append(r)
       result["learners"] = rows
