@@ -145,38 +145,53 @@ def _resting_sphere_model(fx: model.InsertFixture) -> mujoco.MjModel:
   return spec.compile()
 
 
-def test_contact_force_of_a_resting_sphere_balances_its_weight():
+@pytest.mark.parametrize("lateral", [0.0, 3.0])
+def test_contact_force_of_a_resting_sphere_balances_its_weight(lateral):
+  """At rest on the hole's floor (lateral = 0), or pushed into a corner of the hole by a sideways
+  gravity component (m/s^2 along x and y): the floor carries the weight, each wall its share."""
   fx = model.InsertFixture()
   m = _resting_sphere_model(fx)
+  m.opt.gravity[:] = [lateral, lateral, -9.81]
   d = mujoco.MjData(m)
-  for _ in range(1500):  # falls 1 cm onto the hole's floor and comes to rest
+  for _ in range(1500):  # falls 1 cm onto the hole's floor (and into the corner) and rests
     mujoco.mj_step(m, d)
   mujoco.mj_forward(m, d)
-  assert np.abs(d.qvel).max() < 1e-3 and d.ncon >= 1
-  weight = fx.sphere_mass * 9.81
-  native = contact.native_normal_forces(m, d)
-  assert native.sum() == pytest.approx(weight, rel=WEIGHT_RTOL)
+  assert np.abs(d.qvel).max() < 1e-3 and d.ncon == (1 if lateral == 0 else 3)
+  # Largest first: the floor's normal force carries the weight, the two walls the sideways pull.
+  expected = fx.sphere_mass * np.array([9.81, lateral, lateral])[:d.ncon]
+  native = np.sort(contact.native_normal_forces(m, d))[::-1]
+  np.testing.assert_allclose(native, expected, rtol=WEIGHT_RTOL, atol=WEIGHT_RTOL * expected[0])
 
   mx = mjx.put_model(m)
   dx = jax.jit(mjx.forward)(mx, mjx.put_data(m, d))
-  ours = np.asarray(contact.normal_forces(mx, dx))
-  assert ours.sum() == pytest.approx(weight, rel=WEIGHT_RTOL)
-  # Per contact: MJX has one candidate per box, the ones not touching at zero force.
-  np.testing.assert_allclose(np.sort(ours)[-len(native):], np.sort(native), atol=MJX_FORCE_ATOL)
-  assert float(contact.max_normal_force(mx, dx)) == pytest.approx(native.max(), abs=MJX_FORCE_ATOL)
+  ours = np.sort(np.asarray(contact.normal_forces(mx, dx)))[::-1]
+  # MJX has one candidate contact per box; the ones not touching carry zero force.
+  np.testing.assert_allclose(ours[:d.ncon], expected, rtol=WEIGHT_RTOL,
+                             atol=WEIGHT_RTOL * expected[0])
+  np.testing.assert_allclose(ours[d.ncon:], 0.0, atol=1e-6)
+  np.testing.assert_allclose(ours[:d.ncon], native, atol=MJX_FORCE_ATOL)
+  assert float(contact.max_normal_force(mx, dx)) == pytest.approx(native[0], abs=MJX_FORCE_ATOL)
 
 
-def test_contact_force_under_the_elliptic_cone():
+def test_contact_force_under_the_elliptic_cone_while_sliding():
+  """Under the elliptic cone a contact's first row is its normal force; the others are friction,
+  which a sliding sphere makes large (mu = 1), so summing them would show."""
   fx = model.InsertFixture()
   m = _resting_sphere_model(fx)
   m.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
   d = mujoco.MjData(m)
   for _ in range(1500):
     mujoco.mj_step(m, d)
+  d.qvel[0] = 0.3  # sliding along x on the hole's floor
+  mujoco.mj_forward(m, d)
+  native = contact.native_normal_forces(m, d)
+  friction = np.zeros(6)
+  mujoco.mj_contactForce(m, d, int(np.argmax(native)), friction)
+  assert np.abs(friction[1:3]).max() > 0.3 * native.max()  # it slides: friction is large
   mx = mjx.put_model(m)
   dx = jax.jit(mjx.forward)(mx, mjx.put_data(m, d))
-  assert float(jnp.sum(contact.normal_forces(mx, dx))) == pytest.approx(
-      fx.sphere_mass * 9.81, rel=WEIGHT_RTOL)
+  ours = np.asarray(contact.normal_forces(mx, dx))
+  np.testing.assert_allclose(np.sort(ours)[-len(native):], np.sort(native), atol=MJX_FORCE_ATOL)
 
 
 # ------------------------------------------------------------------------------------ the task
