@@ -189,11 +189,12 @@ def worker(args: argparse.Namespace) -> None:
   jax.config.update("jax_compilation_cache_dir", None)  # real compile times
   from sea_jax.agents import loop, parallel
   from sea_jax.envs import env as env_lib
+  from sea_jax.envs import make
   from sea_jax.envs import evaluation
   curve.set(imported_s=curve.now(), jax_version=jax.__version__,
             device=str(jax.devices()[0].device_kind), num_devices=jax.device_count())
 
-  task_env = env_lib.SeaEnv(env_config(args.agent, args.task, args.backend))
+  task_env = make.make_env(env_config(args.agent, args.task, args.backend))
   curve.set(backend=args.backend)
   if args.agent == "classical":
     return _classical(curve, task_env)
@@ -205,7 +206,7 @@ def worker(args: argparse.Namespace) -> None:
     return {k: float(metrics[f"eval/{k}"]) for k in keys}
 
   config = agent_config(args.agent, args.task, json.loads(args.overrides))
-  train_env = env_lib.SeaEnv(env_config(args.agent, args.task, args.backend))
+  train_env = make.make_env(env_config(args.agent, args.task, args.backend))
   curve.set(config=_jsonable(dataclasses.asdict(config)),
             env_config=_jsonable(dataclasses.asdict(train_env.config)))
   module = agent_module(args.agent)
@@ -259,7 +260,7 @@ def worker(args: argparse.Namespace) -> None:
   curve.set(finished_s=curve.now())
   if args.backend != "mjx":
     # Outside the timed part: the final policy on the reference backend.
-    mjx_env = env_lib.SeaEnv(dataclasses.replace(task_env.config, backend="mjx"))
+    mjx_env = make.make_env(dataclasses.replace(task_env.config, backend="mjx"))
     mjx_eval = loop.task_spec_evaluation(mjx_env, trainer.make_policy, evaluation.EVAL_EPISODES,
                                          evaluation.EVAL_SEED, trainer.policy_env)
     metrics = parallel.to_host(jax.jit(mjx_eval)(trainer.policy_params(state)))
@@ -270,6 +271,7 @@ def _classical(curve: Curve, task_env) -> None:
   import jax
   from sea_jax.envs import baselines
   from sea_jax.envs import evaluation
+  from sea_jax.envs import make
   from sea_jax.envs import env as env_lib
   policy = evaluation.state_policy(baselines.make_classical_policy(task_env))
   t0 = curve.now()
@@ -280,7 +282,7 @@ def _classical(curve: Curve, task_env) -> None:
             return_mean=s["return_mean"])
   curve.set(finished_s=curve.now())
   if task_env.config.backend != "mjx":
-    mjx_env = env_lib.SeaEnv(dataclasses.replace(task_env.config, backend="mjx"))
+    mjx_env = make.make_env(dataclasses.replace(task_env.config, backend="mjx"))
     policy = evaluation.state_policy(baselines.make_classical_policy(mjx_env))
     s = jax.jit(lambda: evaluation.evaluate(mjx_env, policy))().summary()
     curve.set(mjx_check={"backend": "mjx", "success_rate": s["success_rate"],

@@ -66,8 +66,8 @@ def test_brax_loop_refuses_the_kl_penalty(env):
 def test_kl_penalty_ppo_learns_reach(env):
   # The defaults with the paper's objective: TASK_SPEC's success on the 1 s episodes rises from
   # the untrained policy's.
-  config = dataclasses.replace(ppo.PPOConfig(), objective="kl_penalty", num_envs=256,
-                               num_timesteps=1_200_000, eval_every=0, eval_episodes=64)
+  config = dataclasses.replace(ppo.PPOConfig(), objective="kl_penalty",
+                               num_timesteps=3_000_000, eval_every=0, eval_episodes=64)
   tr = ppo.make_trainer(config, env, eval_env=env)
   init = jax.jit(tr.init)(jax.random.PRNGKey(0))
   before = float(jax.jit(tr.evaluate)(init)["eval/episode_final_error"])

@@ -142,7 +142,7 @@ def full_length_env(env: Env) -> Env:
   """The task's full-length env for TASK_SPEC's evaluation: `env` itself unless it is a `SeaEnv`
   whose config shortens the episode, in which case a copy with the task's own length."""
   if isinstance(env, env_lib.SeaEnv) and env.config.episode_length is not None:
-    return env_lib.SeaEnv(dataclasses.replace(env.config, episode_length=None))
+    return type(env)(dataclasses.replace(env.config, episode_length=None))  # InsertEnv too
   return env
 
 

@@ -218,8 +218,12 @@ def render_run(recording: Recording, out: os.PathLike | str, width: int = 480, h
   out = pathlib.Path(out)
   qpos = recording.record["qpos"]
   idx = render.frame_indices(qpos.shape[0], recording.env.dt, fps)
+  mocap = recording.record.get("mocap_pos")  # the insert task's block, displaced per episode
+  insert = recording.env.config.task == "insert"
   frames = render.render_frames(recording.env.mj_model, qpos[idx], width, height,
-                                goal=recording.record["goal"])
+                                goal=None if insert else recording.record["goal"],
+                                camera=render.INSERT_CAMERA if insert else render.Camera(),
+                                mocap_pos=None if mocap is None else mocap[idx])
   try:
     out.parent.mkdir(parents=True, exist_ok=True)
     render.write_video(out, frames, fps)

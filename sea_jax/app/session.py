@@ -35,6 +35,7 @@ from typing import Any, Callable, Optional, Sequence
 from sea_jax.agents import loop
 from sea_jax.agents import registry
 from sea_jax.envs import env as env_lib
+from sea_jax.envs import make
 from sea_jax.envs import evaluation
 from sea_jax.app import runs
 
@@ -161,7 +162,7 @@ def make_env(config: env_lib.EnvConfig) -> env_lib.SeaEnv:
     ConfigError: the env refuses the config.
   """
   try:
-    return env_lib.SeaEnv(config)
+    return make.make_env(config)
   except ValueError as e:
     raise ConfigError(f"--env: {e}") from None
 
