@@ -171,6 +171,10 @@ class InsertRewardScales:
   success: float = 1.0
   """Raw: 1 while the insert success test holds."""
 
+  def __post_init__(self):
+    for f in dataclasses.fields(self):  # any sign: a term can be a reward or a penalty
+      validate.real(f.name, getattr(self, f.name))
+
 
 @dataclasses.dataclass(frozen=True)
 class InsertConfig:
@@ -198,12 +202,10 @@ class InsertConfig:
     if not isinstance(self.fixture, model_lib.InsertFixture):
       raise ValueError(f"fixture: got {type(self.fixture).__name__}, expected "
                        "sea_jax.sim.model.InsertFixture")
-    if not 0 <= self.offset_range < self.fixture.hole_half_width + self.fixture.wall_thickness:
-      raise ValueError(f"offset_range: got {self.offset_range!r}, must be >= 0 m and smaller "
-                       "than the block's half-width (hole_half_width + wall_thickness)")
+    validate.real("offset_range", self.offset_range, low=0,
+                  high=self.fixture.hole_half_width + self.fixture.wall_thickness, high_open=True)
     for name in ("start_height", "success_depth", "max_contact_force"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"{name}: got {getattr(self, name)!r}, must be > 0")
+      validate.real(name, getattr(self, name), low=0, low_open=True)
     if not self.success_depth < self.fixture.hole_depth:
       raise ValueError(f"success_depth: got {self.success_depth!r}, must be less than the hole's "
                        f"depth ({self.fixture.hole_depth} m)")

@@ -170,10 +170,9 @@ class InsertFixture:
 
   def __post_init__(self):
     for name in ("sphere_radius", "sphere_mass", "hole_depth", "wall_thickness",
-                 "plate_thickness"):
-      v = getattr(self, name)
-      if not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{name}: got {v!r}, must be > 0")
+                 "plate_thickness", "hole_half_width", "top_height"):
+      validate.real(name, getattr(self, name), low=0, low_open=True)
+    validate.real("friction", self.friction, low=0)
     if not self.hole_half_width > self.sphere_radius:
       raise ValueError(f"hole_half_width: got {self.hole_half_width!r}, must be larger than "
                        f"sphere_radius ({self.sphere_radius}) for the sphere to fit")
@@ -183,8 +182,6 @@ class InsertFixture:
                        "above z = 0")
     if len(self.hole_xy) != 2 or not np.all(np.isfinite(self.hole_xy)):
       raise ValueError(f"hole_xy: got {self.hole_xy!r}, expected two finite numbers")
-    if not self.friction >= 0:
-      raise ValueError(f"friction: got {self.friction!r}, must be >= 0")
     if self.contacts not in CONTACT_MODES:
       raise ValueError(f"contacts: got {self.contacts!r}, allowed {CONTACT_MODES}")
 
