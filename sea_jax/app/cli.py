@@ -424,7 +424,8 @@ def _train_args_class(algo: str) -> type:
                f"(`{PROG} train --algo <algo> --help` lists them).")
   task_help = ("TASK_SPEC task: `reach` (random starts and goals, 5 s), `seed` (the paper's "
                "fixed swing-up to upright, 7 s), `reach-payload` (reach with an unknown load and "
-               "softer springs per episode).")
+               "softer springs per episode) or `insert` (a sphere into a hole displaced by an "
+               "unknown offset, felt through the springs; contacts, MJX).")
   config_help = f"Settings of {algo} ({config_cls.__module__}.{config_cls.__name__})."
   algo_type = Literal[tuple(ALGOS)]  # type: ignore[valid-type]
   task_type = Literal[tuple(env_lib.TASKS)]  # type: ignore[valid-type]
