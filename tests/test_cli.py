@@ -273,6 +273,24 @@ def test_bench_without_the_repository_is_a_clear_error(tmp_path, monkeypatch, ca
   assert "throughput.py" in line and "pip install -e ." in line
 
 
+def test_a_failing_benchmark_script_is_one_line(tmp_path, monkeypatch, capfd):
+  # The script fails in its own code (here: a deliberate ZeroDivisionError after printing part
+  # of its table): one line naming it and its last error, exit code 2, no traceback; --debug
+  # passes the traceback through.
+  script = tmp_path / "benchmarks" / "throughput.py"
+  script.parent.mkdir()
+  script.write_text("import sys\nprint('| num_envs |')\nsys.stdout.flush()\n1 / 0\n")
+  monkeypatch.setattr(cli, "BENCHMARK_SCRIPT", script)
+  code = cli.main(["bench"])
+  out, err = capfd.readouterr()
+  assert code == 2 and "| num_envs |" in out
+  lines = [ln for ln in err.splitlines() if ln.strip()]
+  assert len(lines) == 1 and "Traceback" not in err, err
+  assert "throughput.py failed (exit code 1)" in lines[0] and "ZeroDivisionError" in lines[0]
+  assert cli.main(["bench", "--debug"]) == 2
+  assert "Traceback" in capfd.readouterr().err
+
+
 # --------------------------------------------------------------------------------------------
 # Errors: one line, exit code 2, nothing changed.
 # --------------------------------------------------------------------------------------------

@@ -210,6 +210,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   command, rest = argv[0], argv[1:]
   prog = f"{PROG} {command}"
   context = _Context()
+  context.debug = debug
   try:
     if command not in COMMANDS:
       raise CliError(f"unknown command {command!r} (choose from {', '.join(COMMANDS)}; see "
@@ -241,6 +242,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 class _Context:
   aborted: bool = False
   """A session gave up on a running computation (second Ctrl-C)."""
+  debug: bool = False
+  """`--debug`: tracebacks too (also those of a failing benchmark script)."""
 
 
 def _message(e: Exception, debug: bool) -> str:
@@ -684,9 +687,19 @@ def cmd_bench(argv: Sequence[str], context: _Context) -> int:
     _parse(config_cls, argv, f"{PROG} bench")
   cmd = [sys.executable, str(script), *argv]
   try:
-    return subprocess.call(cmd, cwd=script.parent.parent)
+    # The table goes to the terminal as it is printed; the script's stderr is kept, so that a
+    # failing script is one line here (its traceback with --debug), like every other failure.
+    proc = subprocess.run(cmd, cwd=script.parent.parent, stderr=subprocess.PIPE, text=True)
   except KeyboardInterrupt:
     return EXIT_INTERRUPTED
+  if proc.returncode in (0, EXIT_INTERRUPTED) or context.debug:
+    sys.stderr.write(proc.stderr)
+  if proc.returncode in (0, EXIT_INTERRUPTED):
+    return proc.returncode
+  lines = [ln.strip() for ln in proc.stderr.splitlines() if ln.strip()]
+  last = lines[-1] if lines else "no message"
+  raise CliError(f"benchmarks/{script.name} failed (exit code {proc.returncode}): "
+                 f"{_one_line(last, 300)}")
 
 
 def _benchmark_config_class(script: pathlib.Path) -> Optional[type]:
