@@ -34,7 +34,7 @@ def _leaves_equal(a, b) -> bool:
 
 
 @pytest.mark.parametrize("field, value", [("variant", "nonlinear"), ("features", "pixels"),
-                                          ("optimizer", "rmsprop"), ("discount", 1.0),
+                                          ("optimizer", "rmsprop"), ("discounting", 1.0),
                                           ("k_c", -1.0), ("demo_phase_steps", -1),
                                           ("noise_std", float("nan"))])
 def test_config_rejects_bad_values_naming_the_field(field, value):
@@ -97,7 +97,8 @@ def test_linear_dpg_converges_to_the_lqr_gain():
   gamma = 0.9
   gain = _discounted_lqr_gain(env.a, env.b, env.q, env.r, gamma)  # 2.21
   config = demo_dpg.DemoDPGConfig(
-      variant="linear", features="obs", discount=gamma, num_envs=256, steps_per_chunk=50, demo_phase_steps=256 * 200,
+      variant="linear", features="obs", discounting=gamma, num_envs=256, steps_per_chunk=50,
+      demo_phase_steps=256 * 200,
       noise_std=0.1, actor_learning_rate=1e-2, critic_learning_rate=1e-2, value_learning_rate=1e-2,
       eval_episodes=16)
   trainer = demo_dpg.make_trainer(config, env)

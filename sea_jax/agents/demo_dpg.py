@@ -39,37 +39,39 @@ in the observation (one control step; the DMP's state itself is part of the env 
 follows the learned weights, which the learner writes into the envs' `info` before each step).
 
 Data parallel like the other agents: one `TrainState` pytree on a 1-D mesh, envs and replay
-sharded, everything else replicated with `pmean`-averaged gradients.
+sharded, everything else replicated with `pmean`-averaged gradients. The run settings, the mesh,
+the `shard_map`, the evaluation and the gradient steps' scan are the shared skeleton's
+(`sea_jax.agents.base`); this module holds the config, the losses, the state and the update.
 
 The learner also runs on any Brax env with actions in [-1, 1] (then without a DMP: the nominal
 is 0 and `features` must be 'obs'), which the tests use for a linear system with a quadratic
 cost, where the optimal `theta` is the LQR gain.
 
 Public API:
-  `DemoDPGConfig`: settings.
-  `make_trainer(config, env) -> loop.Trainer`.
+  `DemoDPGConfig`: settings (a `base.OffPolicyConfig`).
+  `make_trainer(config, env, eval_env) -> loop.Trainer`.
   `policy_env(config, env, params)`: the env a trained policy acts in (the DMPWrapper with the
     learned DMP), for evaluation and rendering.
   `features`, `compatible_q`, `linear_critic_loss`, `dpg_objective`: the linear variant's pieces.
-  `train(config, env, rng, progress_fn)`: Brax's shape.
+  `train(config, env, rng, progress_fn, eval_env)`: Brax's shape (`base.train`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import time
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from brax.envs.base import Env
 from brax.envs.base import State as EnvState
 from flax import struct
 from jax.sharding import PartitionSpec as P
 
+from sea_jax.sim import validate
+from sea_jax.agents import base
 from sea_jax.agents import ddpg
 from sea_jax.agents import loop
 from sea_jax.agents import networks
@@ -78,23 +80,34 @@ from sea_jax.agents import replay
 from sea_jax.control import dmp
 from sea_jax.envs import demonstration
 from sea_jax.envs import env as env_lib
-from sea_jax.envs import evaluation
 
 Params = Any
 AXIS = parallel.AXIS
 VARIANTS = ("linear", "deep")
 FEATURES = ("tracking", "obs")
 OPTIMIZERS = ("adam", "sgd")
+LEARN_KEYS = ("critic_loss", "actor_loss", "td_error")
+"""The metrics of one update (`train/<key>`: their means over a chunk)."""
 
 
 @dataclasses.dataclass(frozen=True)
-class DemoDPGConfig:
-  """Settings of a learning-from-demonstration run, validated on construction.
+class DemoDPGConfig(base.OffPolicyConfig):
+  """Settings of a learning-from-demonstration run, validated on construction (the run and
+  replay settings: `base.OffPolicyConfig`, with this learner's defaults).
 
   Env steps count single-env control steps; `num_envs`, `batch_size` and `replay_size` are
-  totals over all devices.
+  totals over all devices (`batch_size` and `replay_size` matter only where the updates sample
+  the replay buffer, `replays`).
   """
 
+  num_timesteps: int = 20_000_000
+  num_envs: int = 256
+  steps_per_chunk: int = 100
+  """Vectorized env steps (each followed by the updates) per compiled chunk."""
+  batch_size: int = 512
+  """Replay minibatch size (over all devices)."""
+  replay_size: int = 500_000
+  """Replay capacity in transitions (over all devices)."""
   variant: str = "deep"
   """'deep' (mu = DMP + MLP, TD3's critics; the default: it solved reach-payload, see README) or
   'linear' (mu = DMP + theta^T phi, the compatible critic of the source's shallow variant)."""
@@ -109,21 +122,13 @@ class DemoDPGConfig:
   """Phase-stopping coupling of the DMP, `tau_eff = tau (1 + k_c |q - q_ref|^2)`, 1/rad^2."""
   learn_dmp: bool = False
   """The DMP's weights and goal offset are actor parameters too (the fit is the initial value)."""
-  num_timesteps: int = 20_000_000
-  """Env steps to train for (rounded up to whole chunks)."""
-  num_envs: int = 256
-  """Envs stepped in parallel (over all devices)."""
-  steps_per_chunk: int = 100
-  """Vectorized env steps (each followed by the updates) per compiled chunk."""
   demo_phase_steps: int = 128_000
   """Env steps at the start in which only the critic learns (from DMP-only rollouts); the actor
   learns afterwards. The default is one episode of each of the 256 envs."""
-  episode_length: Optional[int] = None
-  """Time limit of training episodes (truncation); None: the env's `episode_length`."""
-  discount: float = 0.98
-  """Discount factor gamma per control step, in [0, 1)."""
-  reward_scale: float = 1.0
-  """Factor on rewards in the critic target."""
+  discounting: float = 0.98
+  """Discount factor gamma per transition (per `action_repeat` control steps), in [0, 1)."""
+  reward_scaling: float = 1.0
+  """Factor on rewards in the critic target, > 0."""
   noise_std: float = 0.02
   """Std of the Gaussian exploration noise on the actions (action units; 0.02 is 0.06-0.08 rad
   of link reference on the SEA arm)."""
@@ -142,12 +147,6 @@ class DemoDPGConfig:
   use_replay: bool = False
   """Linear variant: learn from replay minibatches instead of the latest batch of transitions
   (the deep variant always does)."""
-  replay_size: int = 500_000
-  """Replay capacity in transitions (over all devices)."""
-  batch_size: int = 512
-  """Replay minibatch size (over all devices)."""
-  grad_updates_per_step: int = 1
-  """Updates after each vectorized env step."""
   hidden_sizes: tuple[int, ...] = (64, 64)
   """Deep variant: hidden widths of the actor's MLP and of each critic."""
   residual_scale: float = 0.1
@@ -162,65 +161,24 @@ class DemoDPGConfig:
   """Deep variant with td3: the smoothing noise is clipped to +-noise_clip."""
   policy_delay: int = 2
   """Deep variant with td3: critic steps per actor and target update."""
-  seed: int = 0
-  """Seed of the run when `train` gets no `rng`."""
-  eval_every: int = 1
-  """Evaluate before training and after every this many chunks (and after the last); 0: only
-  after the last."""
-  eval_episodes: int = evaluation.EVAL_EPISODES
-  """Episodes of an evaluation (TASK_SPEC: 256)."""
-  eval_seed: int = evaluation.EVAL_SEED
-  """Seed of the evaluation episodes (TASK_SPEC's fixed one)."""
-  stop_success_rate: Optional[float] = None
-  """Stop after the first evaluation whose success rate is >= this; None: never."""
-  num_devices: Optional[int] = None
-  """Devices to train on; None: all."""
 
   def __post_init__(self):
-    def integer(name, low):
-      v = getattr(self, name)
-      if not isinstance(v, int) or isinstance(v, bool) or v < low:
-        raise ValueError(f"{name}: got {v!r}, must be an integer >= {low}")
-
-    for name in ("num_timesteps", "num_envs", "steps_per_chunk", "replay_size", "batch_size",
-                 "grad_updates_per_step", "policy_delay", "eval_episodes"):
-      integer(name, 1)
-    for name in ("demo_phase_steps", "seed", "eval_every", "eval_seed"):
-      integer(name, 0)
-    if self.episode_length is not None:
-      integer("episode_length", 1)
-    if self.num_devices is not None:
-      integer("num_devices", 1)
-    for name, allowed in (("variant", VARIANTS), ("features", FEATURES),
-                          ("optimizer", OPTIMIZERS)):
-      if getattr(self, name) not in allowed:
-        raise ValueError(f"{name}: got {getattr(self, name)!r}, allowed {allowed}")
-    if not 0.0 <= self.discount < 1.0:
-      raise ValueError(f"discount: got {self.discount}, must be in [0, 1)")
-    if not 0.0 < self.tau <= 1.0:
-      raise ValueError(f"tau: got {self.tau}, must be in (0, 1]")
+    super().__post_init__()
+    validate.integer("policy_delay", self.policy_delay, low=1)
+    validate.integer("demo_phase_steps", self.demo_phase_steps, low=0)
+    validate.choice("variant", self.variant, VARIANTS)
+    validate.choice("features", self.features, FEATURES)
+    validate.choice("optimizer", self.optimizer, OPTIMIZERS)
+    validate.real("discounting", self.discounting, low=0, high=1, high_open=True)
+    validate.real("tau", self.tau, low=0, high=1, low_open=True)
     for name in ("actor_learning_rate", "critic_learning_rate", "value_learning_rate",
-                 "dmp_learning_rate", "residual_scale"):
-      if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-        raise ValueError(f"{name}: got {getattr(self, name)}, must be finite and > 0")
+                 "dmp_learning_rate", "residual_scale", "reward_scaling"):
+      validate.real(name, getattr(self, name), low=0, low_open=True)
     for name in ("noise_std", "policy_noise", "noise_clip", "k_c"):
-      if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-        raise ValueError(f"{name}: got {getattr(self, name)}, must be finite and >= 0")
-    if self.replay_size < self.batch_size:
-      raise ValueError(f"replay_size: got {self.replay_size}, must be >= batch_size "
-                       f"({self.batch_size})")
-    if not isinstance(self.hidden_sizes, tuple) or not all(
-        isinstance(h, int) and h >= 1 for h in self.hidden_sizes):
-      raise ValueError(f"hidden_sizes: got {self.hidden_sizes!r}, must be a tuple of integers >= 1")
+      validate.real(name, getattr(self, name), low=0)
+    validate.sizes("hidden_sizes", self.hidden_sizes)
     if self.demo is not None and not isinstance(self.demo, str):
       raise ValueError(f"demo: got {self.demo!r}, must be a file path or None")
-    if self.stop_success_rate is not None and not 0.0 <= self.stop_success_rate <= 1.0:
-      raise ValueError(f"stop_success_rate: got {self.stop_success_rate}, must be in [0, 1]")
-
-  @property
-  def env_steps_per_chunk(self) -> int:
-    """Env steps of one chunk (all envs, all devices)."""
-    return self.steps_per_chunk * self.num_envs
 
   @property
   def replays(self) -> bool:
@@ -385,12 +343,12 @@ def policy_env(config: DemoDPGConfig, env: Env, params: Optional[PolicyParams] =
   """
   if not isinstance(env, env_lib.SeaEnv):
     return env
-  base = load_dmp(config) if base_dmp is None else base_dmp
+  fitted = load_dmp(config) if base_dmp is None else base_dmp
   offset = None
   if params is not None and config.learn_dmp:
-    base = base.replace(weights=jnp.asarray(params.actor["dmp_weights"]))
+    fitted = fitted.replace(weights=jnp.asarray(params.actor["dmp_weights"]))
     offset = jnp.asarray(params.actor["goal_offset"])
-  return demonstration.DMPWrapper(env, base, config.k_c, goal_offset=offset)
+  return demonstration.DMPWrapper(env, fitted, config.k_c, goal_offset=offset)
 
 
 # --------------------------------------------------------------------------------------------
@@ -405,40 +363,51 @@ def _optimizer(config: DemoDPGConfig, rates: dict[str, float]) -> optax.Gradient
                                lambda params: {k: k for k in params})
 
 
-def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
+def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None) -> loop.Trainer:
   """Builds the pure functions of a run on `env` (see `sea_jax.agents.loop.Trainer`).
 
-  A `SeaEnv` (position mode) is wrapped in the `DMPWrapper` of the demonstration's DMP; its
-  evaluation is TASK_SPEC's (`eval_episodes` episodes from `eval_seed` on the task's full-length
-  env, `evaluate(state, rng)` ignores `rng`). Other envs run without a DMP (nominal 0) and are
-  evaluated on `eval_episodes` episodes of their `episode_length` (`eval/episode_<metric>`: the
-  metrics summed over an episode).
+  A `SeaEnv` (position mode) is wrapped in the `DMPWrapper` of the demonstration's DMP
+  (`policy_env`, also the trainer's `policy_env`). The mesh, the evaluation and the host views
+  are `base.build_trainer`'s: on a `SeaEnv`, TASK_SPEC's evaluation (`eval_episodes` episodes
+  from `eval_seed` on the task's full-length env, in its `DMPWrapper` with the policy's DMP;
+  `evaluate(state, rng)` ignores `rng`); other envs run without a DMP (nominal 0) and are
+  evaluated by `base.generic_evaluation` (`eval/episode_<metric>`: the metrics summed over an
+  episode).
+
+  Args:
+    config: the run's settings.
+    env: an unbatched Brax env with actions in [-1, 1] (a `SeaEnv` in position mode for the
+      DMP); batching, time limit and auto-reset happen here.
+    eval_env: the env to evaluate on (unwrapped: the trainer wraps it in the policy's
+      `DMPWrapper`); default `loop.full_length_env(env)`.
 
   Raises:
     ValueError: a bad demonstration file (naming it), 'tracking' features or `learn_dmp` on an
-      env that is not a SeaEnv, sizes that do not divide by the devices.
+      env that is not a SeaEnv, sizes that do not divide by the devices, a replay buffer that
+      cannot hold one step of all envs, an episode length that is unknown or not a multiple of
+      `action_repeat`.
   """
-  mesh = parallel.make_mesh(config.num_devices)
-  num_devices = mesh.devices.size
-  for name in ("num_envs", "batch_size"):
-    if getattr(config, name) % num_devices:
-      raise ValueError(f"{name}: got {getattr(config, name)}, must be divisible by the "
-                       f"{num_devices} devices")
-  local_envs = config.num_envs // num_devices
-  local_batch = config.batch_size // num_devices
-
   sea = isinstance(env, env_lib.SeaEnv)
   if not sea and (config.features != "obs" or config.learn_dmp):
     raise ValueError(f"features: got {config.features!r}{' with learn_dmp' * config.learn_dmp}; "
                      "an env that is not a SeaEnv has no DMP: use features='obs', learn_dmp=False")
+  layout = base.make_layout(config, env, eval_env,
+                            per_device=base.OFF_POLICY_PER_DEVICE if config.replays else ())
+  local_envs = layout.local(config.num_envs)
+  local_batch = layout.local(config.batch_size)
+  capacity = layout.local(config.replay_size) if config.replays else local_envs
+  if capacity < local_envs:
+    raise ValueError(f"replay_size: got {config.replay_size}, must hold at least one step of "
+                     f"all envs ({config.num_envs})")
+  episode_length = layout.episode_length
+  if episode_length % config.action_repeat:
+    raise ValueError(f"action_repeat: got {config.action_repeat}, the episode length "
+                     f"{episode_length} must be a multiple of it")
+
   base_dmp = load_dmp(config) if sea else None
   train_env = policy_env(config, env, base_dmp=base_dmp)
-  episode_length = config.episode_length or getattr(env, "episode_length", None)
-  if not isinstance(episode_length, int):
-    raise ValueError("episode_length: got None and the env has no integer `episode_length`")
   obs_size, action_size = train_env.observation_size, env.action_size
   dt = float(env.dt) if sea else 0.0
-  capacity = config.replay_size // num_devices if config.replays else local_envs
   buffer = replay.make_ring_buffer(capacity)
 
   # ---------------------------------------------------------------- the actor
@@ -491,9 +460,6 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
   smoothing = config.policy_noise if (config.variant == "deep" and config.td3) else 0.0
   actor_delay = config.policy_delay if (config.variant == "deep" and config.td3) else 1
 
-  def device_rng(rng):
-    return jax.random.fold_in(rng, jax.lax.axis_index(AXIS))
-
   def with_dmp(env_state: EnvState, actor: Params) -> EnvState:
     """The envs' DMP follows the learned one (learn_dmp)."""
     if not config.learn_dmp:
@@ -508,7 +474,7 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
   def local_init(rng):
     k_actor, k_critic, k_env, k_run = jax.random.split(rng, 4)
     actor, critic = init_actor(k_actor), init_critic(k_critic)
-    env_state = jax.vmap(train_env.reset)(jax.random.split(device_rng(k_env), local_envs))
+    env_state = jax.vmap(train_env.reset)(jax.random.split(base.device_rng(k_env), local_envs))
     env_state = with_dmp(env_state, actor)
     zeros_obs = jnp.zeros((obs_size,), jnp.float32)
     example = ddpg.Transition(obs=zeros_obs, action=jnp.zeros((action_size,), jnp.float32),
@@ -533,8 +499,8 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
     m = jax.lax.stop_gradient(mu(ts.actor, batch.obs))
     next_v = value_features(features(config.features, batch.next_obs)) @ ts.critic["v"]
     # Q(s', mu(s')) = V_v(s'): the advantage term vanishes at u = mu.
-    target = jax.lax.stop_gradient(config.reward_scale * batch.reward
-                                   + config.discount * batch.discount * next_v)
+    target = jax.lax.stop_gradient(config.reward_scaling * batch.reward
+                                   + config.discounting * batch.discount * next_v)
     (c_loss, delta), c_grads = jax.value_and_grad(linear_critic_loss, has_aux=True)(
         ts.critic, phi, batch.action, m, target)
     # The actor steps along the critic of before this update (simultaneous, as COPDAC-Q).
@@ -554,8 +520,8 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
     next_action = ddpg.target_actions(mu(ts.target_actor, batch.next_obs), rng, smoothing,
                                       config.noise_clip)
     next_q = critic_net.apply(ts.target_critic, batch.next_obs, next_action)
-    target = ddpg.td_targets(batch.reward, batch.discount, next_q, config.discount,
-                             config.reward_scale)
+    target = ddpg.td_targets(batch.reward, batch.discount, next_q, config.discounting,
+                             config.reward_scaling)
     (c_loss, q), c_grads = jax.value_and_grad(ddpg.critic_loss, has_aux=True)(
         ts.critic, nets, batch.obs, batch.action, target)
     critic, critic_opt_state = apply(critic_opt, c_grads, ts.critic_opt_state, ts.critic)
@@ -580,31 +546,28 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
     return ts, {"critic_loss": jax.lax.pmean(c_loss, AXIS), "actor_loss": a_loss,
                 "td_error": jax.lax.pmean(jnp.mean(jnp.abs(q - target[:, None])), AXIS)}
 
-  def learn(ts: TrainState, transition: ddpg.Transition, rng):
+  def update(ts: TrainState, rng, latest: ddpg.Transition):
+    """One update, on a replay minibatch or on `latest` (this step's transitions)."""
+    k_sample, k_smooth = jax.random.split(base.device_rng(rng))
+    batch = buffer.sample(ts.replay, k_sample, local_batch) if config.replays else latest
+    if config.variant == "linear":
+      return linear_update(ts, batch, actor_moves(ts))
+    return deep_update(ts, batch, actor_moves(ts), k_smooth)
+
+  def actor_moves(ts: TrainState) -> jax.Array:
     # After the demonstration phase: the batch's newest data (this step, already counted in
     # env_steps) lies past its first demo_phase_steps env steps.
-    actor_moves = ts.env_steps > config.demo_phase_steps
-
-    def one(ts, key):
-      k_sample, k_smooth = jax.random.split(device_rng(key))
-      batch = buffer.sample(ts.replay, k_sample, local_batch) if config.replays else transition
-      if config.variant == "linear":
-        return linear_update(ts, batch, actor_moves)
-      return deep_update(ts, batch, actor_moves, k_smooth)
-
-    ts, metrics = jax.lax.scan(one, ts, jax.random.split(rng, config.grad_updates_per_step))
-    metrics = jax.tree.map(jnp.mean, metrics)
-    metrics["actor_moves"] = actor_moves.astype(jnp.float32)
-    return ts, metrics
+    return ts.env_steps > config.demo_phase_steps
 
   # ---------------------------------------------------------------- one env step
   def train_step(ts: TrainState, _):
     rng, k_noise, k_reset, k_learn = jax.random.split(ts.rng, 4)
     obs = ts.env_state.obs
-    noise = config.noise_std * jax.random.normal(device_rng(k_noise), (local_envs, action_size))
+    noise = config.noise_std * jax.random.normal(base.device_rng(k_noise),
+                                                 (local_envs, action_size))
     action = jnp.clip(mu(ts.actor, obs) + noise, -1.0, 1.0)
-    out = ddpg.step_envs(train_env, episode_length, 1, ts.env_state, ts.episode_steps, action,
-                         device_rng(k_reset))
+    out = ddpg.step_envs(train_env, episode_length, config.action_repeat, ts.env_state,
+                         ts.episode_steps, action, base.device_rng(k_reset))
     sums = {k: ts.episode_metrics[k] + (out.transition.reward if k == "reward" else out.metrics[k])
             for k in ts.episode_metrics}
     finished = out.done.astype(jnp.float32)
@@ -613,13 +576,17 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
     ts = ts.replace(
         replay=buffer.insert(ts.replay, out.transition) if config.replays else ts.replay,
         env_state=out.env_state,
-        episode_steps=jnp.where(out.done, 0, ts.episode_steps + 1),
+        episode_steps=jnp.where(out.done, 0, ts.episode_steps + config.action_repeat),
         episode_metrics=jax.tree.map(lambda v: jnp.where(out.done, 0.0, v), sums),
-        rng=rng, env_steps=ts.env_steps + config.num_envs)
-    ts, learn_metrics = learn(ts, out.transition, k_learn)
+        rng=rng, env_steps=ts.env_steps + config.num_envs * config.action_repeat)
+    # The critic learns from the first step on; the actor after the demonstration phase.
+    learn = base.make_learn(functools.partial(update, latest=out.transition),
+                            config.grad_updates_per_step, LEARN_KEYS)
+    ts, learn_metrics = learn(ts, k_learn, True)
+    step_metrics.update(learn_metrics, actor_moves=actor_moves(ts).astype(jnp.float32))
     # The envs (reset ones included) step on with the DMP as just learned.
     ts = ts.replace(env_state=with_dmp(ts.env_state, ts.actor))
-    return ts, {**step_metrics, **learn_metrics}
+    return ts, step_metrics
 
   def local_chunk(ts: TrainState):
     ts, m = jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
@@ -630,12 +597,7 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
     metrics["train/grad_steps"] = ts.grad_steps
     return ts, metrics
 
-  specs = _state_specs()
-  shard_map = functools.partial(jax.shard_map, mesh=mesh, check_vma=False)
-  init = shard_map(local_init, in_specs=P(), out_specs=specs)
-  chunk = shard_map(local_chunk, in_specs=(specs,), out_specs=(specs, P()))
-
-  # ---------------------------------------------------------------- policy and evaluation
+  # ---------------------------------------------------------------- policy
   def make_policy(params: PolicyParams, deterministic: bool = True) -> loop.Policy:
     def policy(obs, rng=None):
       batched = obs.ndim > 1
@@ -647,57 +609,16 @@ def make_trainer(config: DemoDPGConfig, env: Env) -> loop.Trainer:
       return (action if batched else action[0]), {}
     return policy
 
-  def evaluate_params(params: PolicyParams) -> dict[str, jax.Array]:
-    if sea:
-      eval_env = policy_env(config, loop.full_length_env(env), params, base_dmp)
-      policy = evaluation.obs_policy(make_policy(params))
-      return loop.evaluation_metrics(evaluation.evaluate(
-          eval_env, policy, num_episodes=config.eval_episodes, seed=config.eval_seed))
-    return _generic_evaluation(env, make_policy(params), config.eval_episodes, config.eval_seed)
-
-  def evaluate(ts: TrainState, rng: Optional[jax.Array] = None) -> dict[str, jax.Array]:
-    del rng  # the evaluation episodes come from config.eval_seed
-    return evaluate_params(PolicyParams(actor=ts.actor))
-
-  def policy_params(ts: TrainState) -> PolicyParams:
-    return parallel.to_host(PolicyParams(actor=ts.actor))
-
-  def env_steps(ts: TrainState) -> int:
-    return int(parallel.to_host(ts.env_steps))
-
-  return loop.Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=make_policy,
-                      policy_params=policy_params, evaluate_params=evaluate_params,
-                      env_steps=env_steps, mesh=mesh, config=config,
-                      policy_env=lambda env_, params: policy_env(config, env_, params, base_dmp))
-
-
-def _generic_evaluation(env: Env, policy: loop.Policy, num_episodes: int, seed: int
-                        ) -> dict[str, jax.Array]:
-  """Deterministic episodes of a Brax env that is not a SeaEnv: `eval/episode_reward` and
-  `eval/episode_<m>` (metric `m` summed over the `env.episode_length` steps), means over
-  episodes."""
-  state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), num_episodes))
-
-  def body(carry, _):
-    state, sums = carry
-    state = jax.vmap(env.step)(state, policy(state.obs)[0])
-    values = {**state.metrics, "reward": state.reward}
-    return (state, {k: sums[k] + values[k] for k in sums}), None
-
-  sums = {k: jnp.zeros((num_episodes,)) for k in (*state.metrics, "reward")}
-  (_, sums), _ = jax.lax.scan(body, (state, sums), None, length=env.episode_length)
-  return {f"eval/episode_{k}": jnp.mean(v) for k, v in sums.items()}
+  return base.build_trainer(config, layout, base.Agent(
+      init=local_init, chunk=local_chunk, state_specs=_state_specs(), make_policy=make_policy,
+      policy_params=lambda ts: PolicyParams(actor=ts.actor), steps=lambda ts: ts.env_steps,
+      env_steps_per_step=1,
+      policy_env=lambda env_, params: policy_env(config, env_, params, base_dmp)))
 
 
 def train(config: DemoDPGConfig, env: Env, rng: Optional[jax.Array] = None,
-          progress_fn: Optional[loop.ProgressFn] = None
+          progress_fn: Optional[loop.ProgressFn] = None, eval_env: Optional[Env] = None
           ) -> tuple[Callable[..., loop.Policy], PolicyParams, dict[str, float]]:
-  """Trains on `env`, Brax's way (not pure: runs chunks, calls `progress_fn` between them).
-
-  Returns:
-    `(make_policy, params, metrics)`; the policy acts in `policy_env(config, env, params)`.
-  """
-  start = time.monotonic()
-  trainer = make_trainer(config, env)
-  state, metrics = loop.run_chunks(trainer, rng, progress_fn, start)
-  return trainer.make_policy, trainer.policy_params(state), metrics
+  """Trains on `env` (`base.train` over `make_trainer`); the policy of `params` acts in
+  `policy_env(config, env, params)`."""
+  return base.train(make_trainer, config, env, rng, progress_fn, eval_env)
