@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from jax.sharding import PartitionSpec as P
 
+from sea_jax.envs import demonstration
 from sea_jax.envs import env as env_lib
 from sea_jax.envs import evaluation
 from sea_jax.sim import model
@@ -178,16 +179,17 @@ def test_generic_evaluation_sums_env_metrics_per_episode():
 # --------------------------------------------------------------------------------- TASK_SPEC
 
 
-@pytest.mark.parametrize("algo", ["ppo", "sac", "ddpg"])
+@pytest.mark.parametrize("algo", ["ppo", "sac", "ddpg", "demo-dpg"])
 def test_every_agent_evaluates_by_task_spec_on_a_sea_env(algo, monkeypatch):
   # Training on 10-step episodes; the evaluation must be TASK_SPEC's (`loop.task_spec_evaluation`)
-  # on the task's full 500 steps, from the fixed evaluation seed, and be what the trainer's
+  # on the task's full 500 steps, from the fixed evaluation seed, in the trainer's `policy_env`
+  # (the task's env itself, or demo-dpg's DMPWrapper), and be what the trainer's
   # `evaluate_params` runs. (That function against `evaluation.evaluate`: the PPO learning test
   # in `test_ppo_sac.py`.)
   calls = []
 
-  def spy(eval_env, make_policy, num_episodes, seed):
-    calls.append((eval_env, num_episodes, seed))
+  def spy(eval_env, make_policy, num_episodes, seed, policy_env=loop.same_env):
+    calls.append((eval_env, num_episodes, seed, policy_env))
     return lambda params: {"eval/spy": params}
 
   monkeypatch.setattr(loop, "task_spec_evaluation", spy)
@@ -195,7 +197,13 @@ def test_every_agent_evaluates_by_task_spec_on_a_sea_env(algo, monkeypatch):
                                          backend="fused", episode_length=10))
   module, config_cls = registry.ALGOS[algo].load()
   trainer = module.make_trainer(config_cls(num_envs=8, eval_episodes=4), env)
-  [(eval_env, num_episodes, seed)] = calls
+  [(eval_env, num_episodes, seed, policy_env)] = calls
   assert isinstance(eval_env, env_lib.SeaEnv) and eval_env.episode_length == 500
   assert (num_episodes, seed) == (4, evaluation.EVAL_SEED)
+  assert policy_env is trainer.policy_env
+  acting_env = policy_env(eval_env, None)  # demo-dpg without learn_dmp: the fitted DMP
+  if algo == "demo-dpg":
+    assert isinstance(acting_env, demonstration.DMPWrapper) and acting_env.env is eval_env
+  else:
+    assert acting_env is eval_env
   assert trainer.evaluate_params("params") == {"eval/spy": "params"}
