@@ -59,6 +59,8 @@ import numpy as np
 from flax import struct
 from jax.typing import ArrayLike
 
+from sea_jax.sim import validate
+
 
 class DynamicsFn(Protocol):
   def __call__(self, x: jax.Array, u: jax.Array, t: jax.Array) -> jax.Array:
@@ -109,21 +111,14 @@ class ILQRConfig:
 
   def __post_init__(self):
     for name in ("max_iterations", "line_search_steps", "box_qp_iterations"):
-      v = getattr(self, name)
-      if not isinstance(v, int) or v < 1:
-        raise ValueError(f"{name}: got {v!r}, must be an integer >= 1")
+      validate.integer(name, getattr(self, name), low=1)
     for name in ("tolerance", "grad_tolerance", "mu_min", "mu_max"):
-      v = getattr(self, name)
-      if not v > 0:
-        raise ValueError(f"{name}: got {v!r}, must be > 0")
-    if not self.mu_init >= 0:
-      raise ValueError(f"mu_init: got {self.mu_init!r}, must be >= 0")
-    if not self.mu_factor > 1:
-      raise ValueError(f"mu_factor: got {self.mu_factor!r}, must be > 1")
+      validate.real(name, getattr(self, name), low=0, low_open=True)
+    validate.real("mu_init", self.mu_init, low=0)
+    validate.real("mu_factor", self.mu_factor, low=1, low_open=True)
     if not self.mu_max > self.mu_min:
       raise ValueError(f"mu_max: got {self.mu_max!r}, must be > mu_min ({self.mu_min!r})")
-    if not 0 <= self.min_reduction_ratio < 1:
-      raise ValueError(f"min_reduction_ratio: got {self.min_reduction_ratio!r}, allowed [0, 1)")
+    validate.real("min_reduction_ratio", self.min_reduction_ratio, low=0, high=1, high_open=True)
 
 
 @struct.dataclass

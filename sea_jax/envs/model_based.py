@@ -40,6 +40,7 @@ from brax.envs.base import State, Wrapper
 from sea_jax.control import classical, ilqr, linear_models
 from sea_jax.envs import env as env_lib
 from sea_jax.sim import dynamics
+from sea_jax.sim import validate
 
 STATE_SIZE = 12
 """`x = [q (3), theta (3), q' (3), theta' (3)]`."""
@@ -115,13 +116,10 @@ class PlannerConfig:
   """Solver settings."""
 
   def __post_init__(self):
-    if not self.reference_duration > 0:
-      raise ValueError(f"reference_duration: got {self.reference_duration!r}, must be > 0")
+    validate.real("reference_duration", self.reference_duration, low=0, low_open=True)
     for name in ("angle_weight", "motor_weight", "velocity_weight", "final_scale"):
-      if not getattr(self, name) >= 0:
-        raise ValueError(f"{name}: got {getattr(self, name)!r}, must be >= 0")
-    if not self.control_weight > 0:
-      raise ValueError(f"control_weight: got {self.control_weight!r}, must be > 0")
+      validate.real(name, getattr(self, name), low=0)
+    validate.real("control_weight", self.control_weight, low=0, low_open=True)
     if not isinstance(self.ilqr, ilqr.ILQRConfig):
       raise ValueError(f"ilqr: got {type(self.ilqr).__name__}, expected ilqr.ILQRConfig")
 
