@@ -120,6 +120,22 @@ def test_linear_dpg_converges_to_the_lqr_gain():
   assert zero["eval/episode_reward"] < 2 * lqr["eval/episode_reward"]
 
 
+def test_action_repeat_holds_each_action_and_counts_its_env_steps():
+  # The run settings are `base.RunConfig`'s, `action_repeat` included: 5 decisions of 4 envs,
+  # each held 2 env steps, are 40 env steps, and each episode is 10 env steps in.
+  config = demo_dpg.DemoDPGConfig(variant="linear", features="obs", num_envs=4,
+                                  steps_per_chunk=5, action_repeat=2, demo_phase_steps=0,
+                                  eval_episodes=2)
+  assert config.env_steps_per_chunk == 40
+  trainer = demo_dpg.make_trainer(config, ScalarLQ())
+  state, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+  assert trainer.env_steps(state) == int(metrics["train/env_steps"]) == 40
+  np.testing.assert_array_equal(state.episode_steps, 10)
+  with pytest.raises(ValueError, match="^action_repeat: got 3, the episode length 20"):
+    demo_dpg.make_trainer(demo_dpg.DemoDPGConfig(
+        variant="linear", features="obs", num_envs=4, action_repeat=3), ScalarLQ())
+
+
 # --------------------------------------------------------------------------------- demonstration
 
 
@@ -251,7 +267,7 @@ def test_without_learn_dmp_the_dmp_stays_bitwise_the_fit(linear_run, fitted):
 def test_resume_from_a_checkpoint_continues_bitwise(linear_run, tmp_path):
   trainer, chunk, states = linear_run
   ckpt = runs.Checkpoints(tmp_path, create=True)
-  ckpt.save(2, states[2], {"chunk": 2})
+  ckpt.save(2, states[2], {"chunk": 2, "env_steps": trainer.env_steps(states[2])})
   target = jax.jit(trainer.init)(jax.random.PRNGKey(1))  # a state of the same structure
   restored, _ = runs.Checkpoints(tmp_path).restore(target, 2)
   resumed = chunk(jax.tree.map(jnp.asarray, restored))[0]

@@ -9,6 +9,8 @@ way lives here, once:
   `eval_every`, `eval_episodes`, `eval_seed`, `stop_success_rate`, `num_devices`.
 - `make_layout(config, env, eval_env, per_device)`: the device mesh (`parallel.make_mesh`), the
   per-device split of the global sizes, the training episode length and the evaluation env.
+- `check_stepping(config, layout, capacity)`: the replay capacity and action repeat of an agent
+  that steps and resets its envs itself (DDPG/TD3, demo-dpg).
 - `device_rng(rng)`: inside the per-device code, a key of this device's own.
 - `build_trainer(config, layout, agent)`: the `loop.Trainer` from an agent's per-device functions:
   `shard_map` of its init and chunk over the mesh from its partition specs, TASK_SPEC's
@@ -22,7 +24,7 @@ env step, batch and replay sizes), `make_learn` (the gradient steps once learnin
 and `learning_means` (their metrics over a chunk).
 
 Public API:
-  `RunConfig`, `OffPolicyConfig`, `Layout`, `make_layout`, `device_rng`, `Agent`,
+  `RunConfig`, `OffPolicyConfig`, `Layout`, `make_layout`, `check_stepping`, `device_rng`, `Agent`,
   `build_trainer`, `generic_evaluation`, `Repeated`, `repeat_step`, `make_learn`,
   `learning_means`, `train`.
 """
@@ -237,6 +239,27 @@ def make_layout(config: RunConfig, env: Env, eval_env: Optional[Env] = None,
                      f"set {type(config).__name__}.episode_length")
   return Layout(mesh=mesh, num_devices=num_devices, episode_length=episode_length,
                 eval_env=eval_env or loop.full_length_env(env))
+
+
+def check_stepping(config: OffPolicyConfig, layout: Layout, capacity: int) -> None:
+  """The checks of an agent that steps, resets and stores its envs' transitions itself
+  (`ddpg.step_envs`, as DDPG/TD3 and demo-dpg do).
+
+  Args:
+    config: the run's settings.
+    layout: the run's layout.
+    capacity: this device's replay capacity in transitions.
+
+  Raises:
+    ValueError: the capacity cannot hold one step of the device's envs; the training episode
+      length is not a multiple of `action_repeat` (the time limit falls between decisions).
+  """
+  if capacity < layout.local(config.num_envs):
+    raise ValueError(f"replay_size: got {config.replay_size}, must hold at least one step of "
+                     f"all envs ({config.num_envs})")
+  if layout.episode_length % config.action_repeat:
+    raise ValueError(f"action_repeat: got {config.action_repeat}, the episode length "
+                     f"{layout.episode_length} must be a multiple of it")
 
 
 def device_rng(rng: jax.Array) -> jax.Array:

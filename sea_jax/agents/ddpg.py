@@ -488,13 +488,8 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
   local_envs = layout.local(config.num_envs)
   local_batch = layout.local(config.batch_size)
   capacity = layout.local(config.replay_size)
-  if capacity < local_envs:
-    raise ValueError(f"replay_size: got {config.replay_size}, must hold at least one step of "
-                     f"all envs ({config.num_envs})")
+  base.check_stepping(config, layout, capacity)
   episode_length = layout.episode_length
-  if episode_length % config.action_repeat:
-    raise ValueError(f"action_repeat: got {config.action_repeat}, the episode length "
-                     f"{episode_length} must be a multiple of it")
 
   obs_size, action_size = env.observation_size, env.action_size
   nets = make_networks(config, obs_size, action_size)

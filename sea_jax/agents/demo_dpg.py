@@ -396,13 +396,8 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
   local_envs = layout.local(config.num_envs)
   local_batch = layout.local(config.batch_size)
   capacity = layout.local(config.replay_size) if config.replays else local_envs
-  if capacity < local_envs:
-    raise ValueError(f"replay_size: got {config.replay_size}, must hold at least one step of "
-                     f"all envs ({config.num_envs})")
+  base.check_stepping(config, layout, capacity)
   episode_length = layout.episode_length
-  if episode_length % config.action_repeat:
-    raise ValueError(f"action_repeat: got {config.action_repeat}, the episode length "
-                     f"{episode_length} must be a multiple of it")
 
   base_dmp = load_dmp(config) if sea else None
   train_env = policy_env(config, env, base_dmp=base_dmp)
