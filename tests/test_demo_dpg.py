@@ -34,7 +34,7 @@ def _leaves_equal(a, b) -> bool:
 
 
 @pytest.mark.parametrize("field, value", [("variant", "nonlinear"), ("features", "pixels"),
-                                          ("optimizer", "rmsprop"), ("discount", 1.0),
+                                          ("optimizer", "rmsprop"), ("discounting", 1.0),
                                           ("k_c", -1.0), ("demo_phase_steps", -1),
                                           ("noise_std", float("nan"))])
 def test_config_rejects_bad_values_naming_the_field(field, value):
@@ -97,7 +97,8 @@ def test_linear_dpg_converges_to_the_lqr_gain():
   gamma = 0.9
   gain = _discounted_lqr_gain(env.a, env.b, env.q, env.r, gamma)  # 2.21
   config = demo_dpg.DemoDPGConfig(
-      variant="linear", features="obs", discount=gamma, num_envs=256, steps_per_chunk=50, demo_phase_steps=256 * 200,
+      variant="linear", features="obs", discounting=gamma, num_envs=256, steps_per_chunk=50,
+      demo_phase_steps=256 * 200,
       noise_std=0.1, actor_learning_rate=1e-2, critic_learning_rate=1e-2, value_learning_rate=1e-2,
       eval_episodes=16)
   trainer = demo_dpg.make_trainer(config, env)
@@ -117,6 +118,22 @@ def test_linear_dpg_converges_to_the_lqr_gain():
   # Returns are negative: within 10% of the optimum, where no feedback costs several times more.
   assert learned["eval/episode_reward"] > 1.1 * lqr["eval/episode_reward"]
   assert zero["eval/episode_reward"] < 2 * lqr["eval/episode_reward"]
+
+
+def test_action_repeat_holds_each_action_and_counts_its_env_steps():
+  # The run settings are `base.RunConfig`'s, `action_repeat` included: 5 decisions of 4 envs,
+  # each held 2 env steps, are 40 env steps, and each episode is 10 env steps in.
+  config = demo_dpg.DemoDPGConfig(variant="linear", features="obs", num_envs=4,
+                                  steps_per_chunk=5, action_repeat=2, demo_phase_steps=0,
+                                  eval_episodes=2)
+  assert config.env_steps_per_chunk == 40
+  trainer = demo_dpg.make_trainer(config, ScalarLQ())
+  state, metrics = jax.jit(trainer.chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+  assert trainer.env_steps(state) == int(metrics["train/env_steps"]) == 40
+  np.testing.assert_array_equal(state.episode_steps, 10)
+  with pytest.raises(ValueError, match="^action_repeat: got 3, the episode length 20"):
+    demo_dpg.make_trainer(demo_dpg.DemoDPGConfig(
+        variant="linear", features="obs", num_envs=4, action_repeat=3), ScalarLQ())
 
 
 # --------------------------------------------------------------------------------- demonstration
@@ -250,7 +267,7 @@ def test_without_learn_dmp_the_dmp_stays_bitwise_the_fit(linear_run, fitted):
 def test_resume_from_a_checkpoint_continues_bitwise(linear_run, tmp_path):
   trainer, chunk, states = linear_run
   ckpt = runs.Checkpoints(tmp_path, create=True)
-  ckpt.save(2, states[2], {"chunk": 2})
+  ckpt.save(2, states[2], {"chunk": 2, "env_steps": trainer.env_steps(states[2])})
   target = jax.jit(trainer.init)(jax.random.PRNGKey(1))  # a state of the same structure
   restored, _ = runs.Checkpoints(tmp_path).restore(target, 2)
   resumed = chunk(jax.tree.map(jnp.asarray, restored))[0]
