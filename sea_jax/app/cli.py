@@ -211,6 +211,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   prog = f"{PROG} {command}"
   context = _Context()
   context.debug = debug
+  if is_process and not debug:
+    # Callbacks of orbax's and TensorStore's I/O threads that fail while a damaged checkpoint is
+    # read (asyncio's "Event loop is closed") print their tracebacks through these hooks; the
+    # command itself catches every error of its own and reports it in one line below.
+    sys.excepthook = lambda *exc: None
+    import threading
+    threading.excepthook = lambda args: None
   try:
     if command not in COMMANDS:
       raise CliError(f"unknown command {command!r} (choose from {', '.join(COMMANDS)}; see "

@@ -244,9 +244,9 @@ class InsertEnv(env_lib.SeaEnv):
     ins = self.config.insert
     return jnp.maximum(tip[2] - (ins.fixture.top_height - ins.success_depth), 0.0)
 
-  def _observe(self, data, goal: jax.Array) -> jax.Array:
+  def _observe(self, data, goal: jax.Array, sys: env_lib.SeaSystem | None = None) -> jax.Array:
     tip = self.tip_position(data.qpos[self.index.q_qpos])
-    parts = [super()._observe(data, goal), (tip - jnp.asarray(self.mouth, tip.dtype)) / TIP_SCALE]
+    parts = [super()._observe(data, goal, sys), (tip - jnp.asarray(self.mouth, tip.dtype)) / TIP_SCALE]
     if self._wrist is not None:
       parts.append(data.sensordata[self._wrist:self._wrist + 3] / FORCE_SCALE)
     return jnp.concatenate(parts)
