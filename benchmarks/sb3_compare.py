@@ -36,20 +36,15 @@ import sys
 import tempfile
 from typing import Any, Optional
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from time_to_solve import _load  # noqa: E402  (the same load-average reading as its table)
+
 AGENTS = ("sb3_ppo", "sb3_td3")
 TASKS = ("reach", "seed")
 ACTION_MODES = {"seed": "torque", "reach": "position"}  # as time_to_solve.py
 GYM_IDS = {"reach": "sea_jax/Reach-v1", "seed": "sea_jax/Seed-v1"}
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 SOLVE_RATE = 0.9  # TASK_SPEC
-
-
-def _load() -> str:
-  try:
-    with open("/proc/loadavg") as f:
-      return " ".join(f.read().split()[:3])
-  except OSError:
-    return "unknown"
 
 
 def make_venv(agent: str, task: str, adapter: str):
