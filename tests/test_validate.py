@@ -97,6 +97,10 @@ def test_validators_accept_good_values():
 # --------------------------------------------------------------------------------- every config
 
 
+OPTIONAL_PACKAGES = ("stable_baselines3", "torch")
+"""Packages of the optional `compare` extra: a module that needs them is skipped where absent."""
+
+
 def _library_configs() -> list[type]:
   """Every public frozen dataclass of the library layers that can be built from defaults.
 
@@ -108,7 +112,12 @@ def _library_configs() -> list[type]:
   root = pathlib.Path(sea_jax.__file__).parent
   for layer in LIBRARY_LAYERS:
     for info in pkgutil.iter_modules([str(root / layer)]):
-      module = importlib.import_module(f"sea_jax.{layer}.{info.name}")
+      try:
+        module = importlib.import_module(f"sea_jax.{layer}.{info.name}")
+      except ModuleNotFoundError as e:  # an optional extra (envs.sb3 needs Stable-Baselines3)
+        if e.name and e.name.split(".")[0] in OPTIONAL_PACKAGES:
+          continue
+        raise
       for name, cls in vars(module).items():
         if (inspect.isclass(cls) and cls.__module__ == module.__name__
             and not name.startswith("_") and dataclasses.is_dataclass(cls)
