@@ -242,9 +242,13 @@ class _Background:
 
     threading.Thread(target=target, daemon=True, name="sea_jax-compile").start()
 
-  def result(self) -> Any:
+  def wait(self) -> None:
+    """Waits (in short sleeps) until `fn` has returned or raised."""
     while not self._done.wait(POLL_S):
       pass
+
+  def result(self) -> Any:
+    self.wait()
     if self._error is not None:
       raise self._error
     return self._value
@@ -388,4 +392,8 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
   if hooks.save is not None and saved != chunk_count:
     phase("save")
     hooks.save(state, p)
+  # A run that ends before the evaluation has compiled (e.g. Ctrl-C or --max-chunks in the first
+  # chunks) waits for that compile: a process that exits while XLA compiles in a thread aborts
+  # ("terminate called after throwing ..."), losing its exit code.
+  eval_compile.wait()
   return state, metrics
