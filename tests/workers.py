@@ -23,8 +23,18 @@ def worker_env(out: os.PathLike | str, devices: int) -> dict[str, str]:
 
 def run_local(code: str, out: os.PathLike | str, devices: int, timeout: float) -> None:
   """Runs `code` in one process with `devices` local devices; fails the test if it fails."""
-  res = subprocess.run([sys.executable, "-c", code], env=worker_env(out, devices),
-                       capture_output=True, text=True, timeout=timeout)
+  def run():
+    return subprocess.run([sys.executable, "-c", code], env=worker_env(out, devices),
+                          capture_output=True, text=True, timeout=timeout)
+
+  res = run()
+  if res.returncode != 0 and "Traceback" not in res.stderr:
+    # A worker that died without a Python error (seen once in a CI run of the 2-device worker:
+    # no traceback, no message) is run once more; a failing check raises a traceback and fails
+    # at once, and a second silent death fails with both outputs.
+    first = f"exit {res.returncode}: " + res.stdout[-1500:] + res.stderr[-1500:]
+    res = run()
+    assert res.returncode == 0, first + " / again: " + res.stdout[-1500:] + res.stderr[-1500:]
   assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
 
 

@@ -235,10 +235,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
       traceback.print_exception(e)
     _error(prog, _message(e, debug))
     code = EXIT_USAGE
-  if is_process and (context.aborted or code == EXIT_USAGE):
+  if is_process and (context.aborted or code in (EXIT_USAGE, EXIT_INTERRUPTED)):
     # After a second Ctrl-C the running chunk cannot be cancelled: do not wait for it. After an
     # error, skip the interpreter's shutdown, where orbax's and TensorStore's pending asyncio
-    # tasks print "Event loop is closed" tracebacks after the one line.
+    # tasks print "Event loop is closed" tracebacks after the one line. After the first Ctrl-C
+    # (the checkpoint is written and closed by then) the same: a thread of XLA or orbax still
+    # running at the interpreter's shutdown aborted the process ("terminate called after
+    # throwing ..."), turning exit code 130 into a SIGABRT.
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
