@@ -114,7 +114,7 @@ def test_ctrl_c_inside_a_running_chunk_leaves_the_loop_at_once():
   def handler(signum, frame):
     raise Abort
 
-  trainer = toy_trainer(ToyConfig(num_timesteps=10, eval_every=0, work=300))
+  trainer = toy_trainer(ToyConfig(num_timesteps=10, eval_every=0, work=1500))  # a ~1.5 s chunk
   t_chunk = {}
 
   def on_phase(name):

@@ -213,11 +213,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   context.debug = debug
   if is_process and not debug:
     # Callbacks of orbax's and TensorStore's I/O threads that fail while a damaged checkpoint is
-    # read (asyncio's "Event loop is closed") print their tracebacks through these hooks; the
-    # command itself catches every error of its own and reports it in one line below.
+    # read (asyncio's "Event loop is closed") print their tracebacks through these hooks or
+    # straight to stderr; the command itself catches every error of its own and reports it in
+    # one line below.
     sys.excepthook = lambda *exc: None
     import threading
     threading.excepthook = lambda args: None
+    sys.stderr = _WithoutLoopClosedTracebacks(sys.stderr)
   try:
     if command not in COMMANDS:
       raise CliError(f"unknown command {command!r} (choose from {', '.join(COMMANDS)}; see "
@@ -246,6 +248,45 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     sys.stderr.flush()
     os._exit(code)
   return code
+
+
+class _WithoutLoopClosedTracebacks:
+  """A stderr that drops the tracebacks ending in asyncio's "Event loop is closed" (printed by
+  orbax's I/O threads after a failed read) and passes everything else through, line by line."""
+
+  def __init__(self, stream):
+    self._stream = stream
+    self._line = ""
+    self._block: list[str] = []
+
+  def write(self, text: str) -> int:
+    self._line += text
+    while "\n" in self._line:
+      line, self._line = self._line.split("\n", 1)
+      self._emit(line + "\n")
+    return len(text)
+
+  def _emit(self, line: str) -> None:
+    if not self._block and not line.startswith("Traceback (most recent call last):"):
+      self._stream.write(line)
+      return
+    self._block.append(line)
+    if len(self._block) > 1 and line[:1] not in (" ", "\t"):  # the exception's line ends it
+      block, self._block = self._block, []
+      if "Event loop is closed" not in line:
+        self._stream.write("".join(block))
+
+  def flush(self) -> None:
+    if self._line:
+      self._emit(self._line)
+      self._line = ""
+    if self._block and not any("Event loop is closed" in b for b in self._block):
+      self._stream.write("".join(self._block))
+    self._block = []
+    self._stream.flush()
+
+  def __getattr__(self, name):
+    return getattr(self._stream, name)
 
 
 @dataclasses.dataclass
