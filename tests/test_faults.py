@@ -421,10 +421,43 @@ def test_second_ctrl_c_aborts_within_a_second_inside_a_chunk(tmp_path):
   ckpts.close()
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "open (issue 16): where orbax itself meets the damage (a checkpoint without checksums), its "
-    "I/O threads still print asyncio 'Event loop is closed' tracebacks intermittently (seen in "
-    "2 of 4 runs on the 2-core machine); checkpoints with checksums never reach orbax damaged"))
+@pytest.mark.filterwarnings("ignore:coroutine .* was never awaited")
+def test_reports_of_reads_orbax_abandoned_are_dropped_and_others_kept(monkeypatch):
+  # After a failed restore, orbax's other reads die later, at a moment set by the garbage
+  # collector: their reports (orbax coroutines; asyncio's "Event loop is closed") reach
+  # sys.unraisablehook. Only those are dropped.
+  import threading
+  import types
+
+  passed = []
+  monkeypatch.setattr(sys, "unraisablehook", lambda u: passed.append(str(u.exc_value)))
+  monkeypatch.setattr(threading, "excepthook", lambda a: passed.append(str(a.exc_value)))
+  namespace = {}
+  exec(compile("async def read():\n  pass\n", "/site-packages/orbax/checkpoint/x.py", "exec"),
+       namespace)
+  orbax_read, own = namespace["read"](), _own_coroutine()
+  report = lambda exc, obj: types.SimpleNamespace(exc_type=type(exc), exc_value=exc,
+                                                 exc_traceback=None, err_msg=None, object=obj)
+  runs._silence_abandoned_reads()
+  runs._silence_abandoned_reads()  # idempotent: one layer
+  sys.unraisablehook(report(Exception("Encountered error while reading array index"), orbax_read))
+  sys.unraisablehook(report(RuntimeError("Event loop is closed"), None))
+  threading.excepthook(types.SimpleNamespace(exc_type=RuntimeError,
+                                             exc_value=RuntimeError("Event loop is closed"),
+                                             exc_traceback=None, thread=None))
+  assert passed == []
+  sys.unraisablehook(report(ValueError("a bug of our own"), own))
+  threading.excepthook(types.SimpleNamespace(exc_type=ValueError, exc_value=ValueError("thread bug"),
+                                             exc_traceback=None, thread=None))
+  assert passed == ["a bug of our own", "thread bug"]
+  orbax_read.close()
+  own.close()
+
+
+async def _own_coroutine():
+  pass
+
+
 def test_the_process_prints_one_line_for_a_damaged_checkpoint(run_dir):
   # The whole process, exit path included: no asyncio or absl lines after the error.
   _damage(run_dir, "truncate")

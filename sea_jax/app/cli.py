@@ -211,15 +211,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
   prog = f"{PROG} {command}"
   context = _Context()
   context.debug = debug
-  if is_process and not debug:
-    # Callbacks of orbax's and TensorStore's I/O threads that fail while a damaged checkpoint is
-    # read (asyncio's "Event loop is closed") print their tracebacks through these hooks or
-    # straight to stderr; the command itself catches every error of its own and reports it in
-    # one line below.
-    sys.excepthook = lambda *exc: None
-    import threading
-    threading.excepthook = lambda args: None
-    sys.stderr = _WithoutLoopClosedTracebacks(sys.stderr)
   try:
     if command not in COMMANDS:
       raise CliError(f"unknown command {command!r} (choose from {', '.join(COMMANDS)}; see "
@@ -239,8 +230,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     code = EXIT_USAGE
   if is_process and (context.aborted or code in (EXIT_USAGE, EXIT_INTERRUPTED)):
     # After a second Ctrl-C the running chunk cannot be cancelled: do not wait for it. After an
-    # error, skip the interpreter's shutdown, where orbax's and TensorStore's pending asyncio
-    # tasks print "Event loop is closed" tracebacks after the one line. After the first Ctrl-C
+    # error, skip the interpreter's shutdown (nothing is left to write). After the first Ctrl-C
     # (the checkpoint is written and closed by then) the same: a thread of XLA or orbax still
     # running at the interpreter's shutdown aborted the process ("terminate called after
     # throwing ..."), turning exit code 130 into a SIGABRT.
@@ -248,45 +238,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     sys.stderr.flush()
     os._exit(code)
   return code
-
-
-class _WithoutLoopClosedTracebacks:
-  """A stderr that drops the tracebacks ending in asyncio's "Event loop is closed" (printed by
-  orbax's I/O threads after a failed read) and passes everything else through, line by line."""
-
-  def __init__(self, stream):
-    self._stream = stream
-    self._line = ""
-    self._block: list[str] = []
-
-  def write(self, text: str) -> int:
-    self._line += text
-    while "\n" in self._line:
-      line, self._line = self._line.split("\n", 1)
-      self._emit(line + "\n")
-    return len(text)
-
-  def _emit(self, line: str) -> None:
-    if not self._block and not line.startswith("Traceback (most recent call last):"):
-      self._stream.write(line)
-      return
-    self._block.append(line)
-    if len(self._block) > 1 and line[:1] not in (" ", "\t"):  # the exception's line ends it
-      block, self._block = self._block, []
-      if "Event loop is closed" not in line:
-        self._stream.write("".join(block))
-
-  def flush(self) -> None:
-    if self._line:
-      self._emit(self._line)
-      self._line = ""
-    if self._block and not any("Event loop is closed" in b for b in self._block):
-      self._stream.write("".join(self._block))
-    self._block = []
-    self._stream.flush()
-
-  def __getattr__(self, name):
-    return getattr(self._stream, name)
 
 
 @dataclasses.dataclass

@@ -671,6 +671,7 @@ class Checkpoints:
       restored = self._manager.restore(chunk, args=ocp.args.Composite(
           state=ocp.args.StandardRestore(wanted), meta=ocp.args.JsonRestore()))
     except Exception as e:  # orbax raises many types (ValueError, KeyError, OSError, ...)
+      _silence_abandoned_reads()
       raise DamagedCheckpoint(chunk, f"orbax cannot read it ({_short_reason(e)})") from None
     items, meta = restored["state"], restored["meta"]
     if not isinstance(meta, dict):
@@ -785,6 +786,44 @@ def _short_reason(e: BaseException) -> str:
   text = re.sub(r"\{.*\}|\[source locations=.*", "", text).strip()
   first = text.split(". ")[0].split(" [")[0]
   return (first[:120] + "...") if len(first) > 120 else (first or type(e).__name__)
+
+
+def _silence_abandoned_reads() -> None:
+  """Drops, for the rest of the process, the reports of the reads orbax abandoned when one array
+  of a checkpoint failed to read (and only those); idempotent.
+
+  orbax reads a checkpoint's arrays concurrently (`asyncio.gather` of one coroutine per array in
+  a fresh event loop that it closes when the gather fails). The other reads stay suspended,
+  held by TensorStore's pending futures: when such a future completes, its callback meets the
+  closed loop (asyncio's "Event loop is closed"); when the coroutine is finally closed, at a time
+  set by the garbage collector and often at the interpreter's exit, orbax's `except
+  BaseException` turns the `GeneratorExit` into "Encountered error while reading array index
+  ..." (a TensorStore repr with absolute paths). Both arrive at `sys.unraisablehook`, whose
+  default prints a traceback after the command's one line, at any later moment.
+  """
+  import sys
+  import threading
+
+  if getattr(sys.unraisablehook, "_sea_jax_abandoned_reads", False):
+    return
+  unraisable_hook, thread_hook = sys.unraisablehook, threading.excepthook
+
+  def abandoned(exc: Optional[BaseException], obj: Any = None) -> bool:
+    code = getattr(obj, "cr_code", None)
+    return ((code is not None and "orbax" in code.co_filename)
+            or (isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"))
+
+  def on_unraisable(unraisable) -> None:
+    if not abandoned(unraisable.exc_value, unraisable.object):
+      unraisable_hook(unraisable)
+
+  def on_thread_exception(args) -> None:
+    if not abandoned(args.exc_value):
+      thread_hook(args)
+
+  on_unraisable._sea_jax_abandoned_reads = True
+  sys.unraisablehook = on_unraisable
+  threading.excepthook = on_thread_exception
 
 
 def _leaves(tree: Any) -> list[Any]:
