@@ -246,8 +246,70 @@ def test_eval_writes_summary_and_plots(ddpg_run, capsys):
   assert summary["classical"]["success_rate"] == 1.0
   assert summary["classical"]["final_error_max"] < 0.05
   assert summary["learned"]["solved"] is False
+  assert "nominal" not in summary  # DDPG learns from scratch: no DMP column
   _png(ddpg_run / "eval" / "learning_curve.png")
   _png(ddpg_run / "eval" / "episode.png")
+
+
+@pytest.mark.skipif(render.backend_problem() is not None, reason=f"no OpenGL backend for "
+                    f"offscreen rendering: {render.backend_problem()}")
+@pytest.mark.parametrize("algo", list(cli.ALGOS))
+def test_every_algorithm_takes_its_flags_and_round_trips_a_resume(algo):
+  # `--algo demo-dpg` once failed before parsing: its settings' field was named `demo-dpg`.
+  cls = cli._train_args_class(algo)
+  args = cli._parse(cls, ["--algo", algo, f"--{algo}.seed", "3"], "sea-jax train")
+  spec = cli._spec_from_args(args)
+  assert spec.algo == algo and spec.agent.seed == 3
+  again = cli._args_from_spec(spec, cls, resume="runs/r")
+  assert cli._spec_from_args(again).agent == spec.agent
+
+
+def test_a_demo_dpg_run_is_evaluated_beside_its_dmp_alone(tmp_path, capsys):
+  from sea_jax.app import evaluate
+  small = ["--demo-dpg.num-envs", 8, "--demo-dpg.steps-per-chunk", 4, "--demo-dpg.batch-size", 8,
+           "--demo-dpg.replay-size", 64, "--demo-dpg.hidden-sizes", 16,
+           "--demo-dpg.eval-every", 0, "--demo-dpg.variant", "linear"]
+  code, _, err = _run(["train", "--algo", "demo-dpg", "--task", "reach-payload", "--runs-dir",
+                       tmp_path, "--name", "d", "--max-chunks", 1, *small], capsys)
+  assert code == 0, err
+  result = evaluate.evaluate_run(tmp_path / "d", episodes=4, notify=lambda _: None)
+  nominal = result.summary["nominal"]
+  assert nominal["label"] == "DMP alone (no learning)" and 0 <= nominal["success_rate"] <= 1
+  assert set(result.records) == {"learned (demo-dpg)", "classical (PD + gravity compensation)",
+                                 "DMP alone (no learning)"}
+  # After 32 env steps of the demonstration phase the linear actor has not moved from theta = 0:
+  # the learned policy is still the DMP alone, episode for episode.
+  np.testing.assert_array_equal(result.records["learned (demo-dpg)"]["q"],
+                                result.records["DMP alone (no learning)"]["q"])
+  recording = evaluate.record_run(tmp_path / "d", "nominal", notify=lambda _: None)
+  assert recording.label == "DMP alone (no learning)"
+  np.testing.assert_array_equal(recording.record["q"],
+                                result.records["DMP alone (no learning)"]["q"])
+
+
+def test_eval_table_shows_the_nominal_controller_beside_the_others():
+  import io
+  import rich.console
+  row = lambda rate: {"success_rate": rate, "final_error_median": 1e-3, "final_error_p90": 2e-3,
+                      "final_error_max": 3e-3, "final_speed_median": 1e-4, "peak_torque_max": 9.0,
+                      "return_mean": -5.0, "blowups": 0}
+  summary = {"task": "reach-payload", "episodes": 256, "eval_seed": 7, "checkpoint": 3,
+             "env_steps": 1000, "algo": "demo-dpg", "learned": {**row(0.97), "solved": True},
+             "classical": row(0.387), "nominal": {"label": "DMP alone (no learning)", **row(0.391)}}
+  console = rich.console.Console(file=io.StringIO(), width=200)
+  cli._print_eval_table(console, summary)
+  text = console.file.getvalue()
+  assert "DMP alone (no learning)" in text
+  success = next(line for line in text.splitlines() if "success rate" in line)
+  assert [c.strip() for c in success.split("│")[2:5]] == ["97.0%", "38.7%", "39.1%"]
+
+
+def test_render_of_the_nominal_controller_needs_a_learner_that_has_one(ddpg_run, capsys):
+  code, _, err = _run(["render", ddpg_run, "--policy", "nominal"], capsys)
+  if render.backend_problem() is None:
+    assert code == 2 and "ddpg learns from scratch" in err and len(err.strip().splitlines()) == 1
+  else:
+    assert code == 2 and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.skipif(render.backend_problem() is not None, reason=f"no OpenGL backend for "

@@ -264,6 +264,31 @@ def test_without_learn_dmp_the_dmp_stays_bitwise_the_fit(linear_run, fitted):
   np.testing.assert_array_equal(env.params.weights, fitted.weights)
 
 
+def test_the_nominal_controller_is_the_dmp_replayed_alone(linear_run):
+  # `Trainer.nominal` (what `sea-jax eval` and `render --policy nominal` show): the fitted DMP
+  # through the internal controller, i.e. the linear policy at theta = 0, not the learned one.
+  from sea_jax.agents import loop
+  from sea_jax.envs import evaluation
+
+  trainer, _, states = linear_run
+  nominal = trainer.nominal
+  assert nominal.label == "DMP alone (no learning)"
+  task_env = loop.full_length_env(env_lib.SeaEnv(env_lib.EnvConfig(task="reach-payload")))
+  record = lambda env, policy: jax.jit(lambda: evaluation.record_episode(
+      env, evaluation.obs_policy(policy), episode=1))()
+  alone = record(nominal.env(task_env), nominal.policy)
+  params = [trainer.policy_params(s) for s in (states[0], states[-1])]
+  assert not params[0].actor["theta"].any() and params[1].actor["theta"].any()
+  at_zero, learned = (record(trainer.policy_env(task_env, p), trainer.make_policy(p))
+                      for p in params)
+  np.testing.assert_array_equal(alone["q"], at_zero["q"])
+  assert not np.array_equal(alone["q"], learned["q"])
+  from sea_jax.agents import ddpg
+  scratch = ddpg.make_trainer(ddpg.DDPGConfig(num_envs=8, steps_per_chunk=4, batch_size=8,
+                                              replay_size=64), env_lib.SeaEnv())
+  assert scratch.nominal is None  # a learner from scratch has none
+
+
 def test_resume_from_a_checkpoint_continues_bitwise(linear_run, tmp_path):
   trainer, chunk, states = linear_run
   ckpt = runs.Checkpoints(tmp_path, create=True)

@@ -371,6 +371,7 @@ class Agent(NamedTuple):
       that large runs do not overflow int32).
     policy_env: `policy_env(env, params) -> env` where the policy acts in another env than the
       task's (`loop.Trainer.policy_env`); default the task's env itself.
+    nominal: the controller the agent builds on, with nothing learned (`loop.Trainer.nominal`).
   """
 
   init: Callable[[jax.Array], Any]
@@ -381,6 +382,7 @@ class Agent(NamedTuple):
   steps: Callable[[Any], jax.Array]
   env_steps_per_step: int
   policy_env: Callable[[Env, Any], Env] = loop.same_env
+  nominal: Optional[loop.Nominal] = None
 
 
 def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Trainer:
@@ -434,7 +436,7 @@ def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Train
   return loop.Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=agent.make_policy,
                       policy_params=policy_params, evaluate_params=evaluate_params,
                       env_steps=env_steps, mesh=layout.mesh, config=config,
-                      policy_env=agent.policy_env)
+                      policy_env=agent.policy_env, nominal=agent.nominal)
 
 
 def train(

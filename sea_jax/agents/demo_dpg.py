@@ -604,11 +604,21 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
       return (action if batched else action[0]), {}
     return policy
 
+  def replay_dmp(obs, rng=None):
+    """The DMP's command alone (the `DMPWrapper`'s `NOMINAL` slice of the observation)."""
+    del rng
+    return obs[..., demonstration.NOMINAL], {}
+
+  nominal_controller = loop.Nominal(
+      label="DMP alone (no learning)", env=lambda env_: policy_env(config, env_, None, base_dmp),
+      policy=replay_dmp) if sea else None
+
   return base.build_trainer(config, layout, base.Agent(
       init=local_init, chunk=local_chunk, state_specs=_state_specs(), make_policy=make_policy,
       policy_params=lambda ts: PolicyParams(actor=ts.actor), steps=lambda ts: ts.env_steps,
       env_steps_per_step=1,
-      policy_env=lambda env_, params: policy_env(config, env_, params, base_dmp)))
+      policy_env=lambda env_, params: policy_env(config, env_, params, base_dmp),
+      nominal=nominal_controller))
 
 
 def train(config: DemoDPGConfig, env: Env, rng: Optional[jax.Array] = None,

@@ -41,6 +41,22 @@ ProgressFn = Callable[[int, Mapping[str, float]], None]
 """`progress_fn(env_steps, metrics)`, called on the host between chunks."""
 
 
+class Nominal(NamedTuple):
+  """The controller a learner builds on, with nothing learned (`Trainer.nominal`): e.g. the
+  demonstration learner's DMP, fitted to its one demonstration, replayed through the env's
+  internal controller.
+
+  Attributes:
+    label: what it is, in a few words (a table's column, a plot's title).
+    env: the env it acts in, given the task's env: `env(task_env) -> env`.
+    policy: `Policy` (`policy(obs, rng) -> (action, extras)`), deterministic.
+  """
+
+  label: str
+  env: Callable[[Env], Env]
+  policy: Policy
+
+
 def same_env(env: Env, params: Any) -> Env:
   """`Trainer.policy_env` of every agent whose policy acts in the task's env itself."""
   del params
@@ -69,6 +85,8 @@ class Trainer(NamedTuple):
       given the task's env (the env itself, `same_env`, for every agent whose policy reads the
       task's observation; the demonstration learner's sees the DMP's state too). Evaluation,
       `sea-jax eval`, `render` and the benchmarks run the policy in it.
+    nominal: the controller the learner builds on, with nothing learned (`Nominal`); None for
+      a learner from scratch. `sea-jax eval` and `render` show it beside the learned policy.
   """
 
   init: Callable[[jax.Array], Any]
@@ -81,6 +99,7 @@ class Trainer(NamedTuple):
   mesh: Mesh
   config: Any
   policy_env: Callable[[Env, Any], Env] = same_env
+  nominal: Optional[Nominal] = None
 
 
 def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:

@@ -158,8 +158,9 @@ class RenderArgs:
   """Where the latest checkpoint is damaged, render the newest intact one."""
   episode: int = 0
   """Which evaluation episode (TASK_SPEC's evaluation seed) to render."""
-  policy: Literal["learned", "classical"] = "learned"
-  """Controller: the run's learned policy or the classical PD with gravity compensation."""
+  policy: Literal["learned", "classical", "nominal"] = "learned"
+  """Controller: the run's learned policy, the classical PD with gravity compensation, or the
+  learner's nominal controller alone (demo-dpg: the DMP of its demonstration, no learning)."""
   format: Literal["gif", "mp4"] = "gif"
   """Video format; MP4 needs the imageio-ffmpeg package."""
   out: Optional[str] = None
@@ -442,9 +443,15 @@ def _train_args_class(algo: str) -> type:
         dataclasses.field(default=DEFAULT_TASK)),
        ("env", Annotated[env_flags, tyro.conf.arg(help=env_flags.__doc__)],
         dataclasses.field(default_factory=env_flags)),
-       (algo, Annotated[config_cls, tyro.conf.arg(help=config_help)],
+       (_algo_field(algo), Annotated[config_cls, tyro.conf.arg(help=config_help)],
         dataclasses.field(default_factory=lambda: default))],
       bases=(TrainOptions,), frozen=True)
+
+
+def _algo_field(algo: str) -> str:
+  """The `TrainArgs` field of an algorithm's settings: its name as an identifier (`demo-dpg` ->
+  `demo_dpg`; tyro spells the flags `--demo-dpg.*` again)."""
+  return algo.replace("-", "_")
 
 
 def _peek(args: Sequence[str], flag: str) -> Optional[str]:
@@ -460,7 +467,7 @@ def _peek(args: Sequence[str], flag: str) -> Optional[str]:
 
 def _spec_from_args(args: Any):
   from sea_jax.app import session
-  agent = getattr(args, args.algo)
+  agent = getattr(args, _algo_field(args.algo))
   for name, value in ALGOS[args.algo].fixed:
     if getattr(agent, name) != value:
       other = next(a for a, s in ALGOS.items() if s.module == ALGOS[args.algo].module
@@ -475,7 +482,7 @@ def _args_from_spec(spec: Any, cls: type, resume: str) -> Any:
   """The parsed arguments that would reproduce `spec` (the defaults of a `--resume`)."""
   options = {k: v for k, v in spec.options.items() if k in TrainOptions().run_options()}
   return cls(algo=spec.algo, task=spec.task, env=_env_flags_class().from_config(spec.env),
-             resume=resume, **{spec.algo: spec.agent}, **options)
+             resume=resume, **{_algo_field(spec.algo): spec.agent}, **options)
 
 
 def _demo_alias(argv: Sequence[str]) -> list[str]:
@@ -623,8 +630,12 @@ def _print_eval_table(console, summary: dict[str, Any]) -> None:
   table.add_column("")
   table.add_column(f"learned ({summary['algo']})", justify="right")
   table.add_column("classical PD", justify="right")
+  columns = ["learned", "classical"]
+  if "nominal" in summary:
+    table.add_column(summary["nominal"]["label"], justify="right")
+    columns.append("nominal")
   for label, key, fmt in rows:
-    table.add_row(label, fmt(summary["learned"][key]), fmt(summary["classical"][key]))
+    table.add_row(label, *(fmt(summary[c][key]) for c in columns))
   console.print(table)
   verdict = ("solves" if summary["learned"]["solved"] else "does not solve")
   console.print(f"the learned policy {verdict} {summary['task']} (TASK_SPEC: >= 90% of 256 "

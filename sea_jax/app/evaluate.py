@@ -68,7 +68,9 @@ class Evaluation:
     run_dir: the run.
     summary: what `summary.json` holds: run, algo, task, checkpoint, env_steps, episodes,
       eval_seed, solve_rate, and `learned` / `classical` (`EvalResult.summary()`, the learned one
-      with `solved`: TASK_SPEC's >= 90% of 256 episodes).
+      with `solved`: TASK_SPEC's >= 90% of 256 episodes); for a learner that builds on a
+      nominal controller (`Trainer.nominal`, e.g. demo-dpg's DMP) also `nominal`, with its
+      `label`.
     records: one recorded episode per controller (`evaluation.record_episode`, numpy), by label.
     episode: which evaluation episode `records` holds.
   """
@@ -82,9 +84,10 @@ class Evaluation:
 def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
                  episodes: int = 256, episode: int = 0, fallback: bool = False,
                  notify: Callable[[str], None] = print) -> Evaluation:
-  """TASK_SPEC's evaluation of a run's learned policy and of the classical controller (Tomei's
-  PD with gravity compensation) on the same `episodes` episodes from the fixed evaluation seed,
-  and one recorded episode of each.
+  """TASK_SPEC's evaluation of a run's learned policy, of the classical controller (Tomei's
+  PD with gravity compensation) and, where the learner has one, of its nominal controller alone
+  (demo-dpg: the DMP replayed through the internal controller) on the same `episodes` episodes
+  from the fixed evaluation seed, and one recorded episode of each.
 
   Raises:
     RunError, ConfigError: see `load_policy`.
@@ -117,6 +120,14 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
   to_np = lambda r: {k: np.asarray(v) for k, v in r.items()}
   records = {f"learned ({spec.algo})": to_np(rec_learned),
              "classical (PD + gravity compensation)": to_np(rec_classical)}
+  nominal = setup.nominal()
+  if nominal is not None:  # the learner's own starting point, e.g. the DMP replayed alone
+    label, nominal_env, nominal_fn = nominal
+    result = jax.jit(lambda: evaluation.evaluate(nominal_env, nominal_fn,
+                                                 num_episodes=episodes))()
+    summary["nominal"] = {"label": label, **result.summary()}
+    records[label] = to_np(jax.jit(lambda: evaluation.record_episode(
+        nominal_env, nominal_fn, episode=episode))())
   return Evaluation(run_dir=pathlib.Path(run_dir), summary=summary, records=records,
                     episode=episode)
 
@@ -174,11 +185,13 @@ class Recording:
 def record_run(run_dir: os.PathLike | str, policy: str = "learned",
                checkpoint: Optional[int] = None, episode: int = 0, fallback: bool = False,
                notify: Callable[[str], None] = print) -> Recording:
-  """One evaluation episode (TASK_SPEC's evaluation seed) of the run's learned policy or of
-  the classical controller.
+  """One evaluation episode (TASK_SPEC's evaluation seed) of the run's learned policy
+  (`policy="learned"`), of the classical controller (`"classical"`) or of the learner's nominal
+  controller alone (`"nominal"`, e.g. demo-dpg's DMP).
 
   Raises:
-    RunError, ConfigError: see `load_policy`.
+    RunError, ConfigError: see `load_policy`; also for `"nominal"` where the run's learner has
+      none (a learner from scratch).
   """
   import jax
   from sea_jax.envs import baselines
@@ -191,6 +204,15 @@ def record_run(run_dir: os.PathLike | str, policy: str = "learned",
     record = jax.jit(lambda p: evaluation.record_episode(setup.policy_env(p), setup.policy_fn(p),
                                                          episode=episode))(loaded.params)
     label, task = f"checkpoint {loaded.meta['chunk']}", loaded.spec.task
+  elif policy == "nominal":
+    spec = session.load_spec(runs.check_run_dir(run_dir))
+    nominal = session.make_setup(spec).nominal()
+    if nominal is None:
+      raise runs.RunError(f"run {run_dir}: --policy nominal: {spec.algo} learns from scratch, "
+                          "with no nominal controller (choose learned or classical)")
+    label, env, fn = nominal
+    record = jax.jit(lambda: evaluation.record_episode(env, fn, episode=episode))()
+    task = spec.task
   else:
     spec = session.load_spec(runs.check_run_dir(run_dir))
     env = session.classical_env(spec.env)

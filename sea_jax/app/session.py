@@ -201,6 +201,14 @@ class Setup:
     """The task's full-length env as the learned policy sees it (`Trainer.policy_env`)."""
     return self.trainer.policy_env(self.eval_env, params)
 
+  def nominal(self) -> Optional[tuple[str, Any, evaluation.PolicyFn]]:
+    """`(label, env, policy_fn)` of the controller the learner builds on, with nothing learned,
+    in the task's full-length env (`Trainer.nominal`); None for a learner from scratch."""
+    nominal = self.trainer.nominal
+    if nominal is None:
+      return None
+    return nominal.label, nominal.env(self.eval_env), evaluation.obs_policy(nominal.policy)
+
 
 def make_setup(spec: RunSpec) -> Setup:
   """Builds the envs and the trainer of a run (before any file is written: the trainer
