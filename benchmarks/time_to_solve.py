@@ -14,6 +14,14 @@ evaluation).
         --out /tmp/sac.json                              # a config field changed (repeatable)
     python benchmarks/time_to_solve.py --agents sac --tasks seed --no-classical --merge
                                                          # re-measure one row of the table
+    python benchmarks/time_to_solve.py --agents ppo --tasks reach --seeds 0,1,2
+                                                         # 3 training seeds (the default)
+
+Learning results are over training seeds (`--seeds`, default 0,1,2: the agent config's `seed`,
+one process each): a row of the table is the median over its seeds with the range [min-max] of
+each figure, and how many seeds solved; an unsolved seed counts as slower than every solved one,
+so the median time exists only where most seeds solved. The JSON holds the aggregated `rows`,
+each seed's row (`seed_rows`) and each seed's run with its learning curve (`runs`).
 
 Physics: TASK_SPEC's (1 ms steps, 10 per control step), computed by the env's `fused` backend by
 default (`--backend`): the same MuJoCo dynamics as the `mjx` reference, about 10x faster on CPU
@@ -356,6 +364,38 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
   }
 
 
+def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+  """One row per (agent, task) over its seeds' rows (`summarize`), in their order: `seeds`,
+  `solved_seeds`, `solved` (a majority solved), and for each figure its median and `*_range`
+  `[min, max]` over the seeds that have it; `time_to_solve_s` counts an unsolved seed as slower
+  than every solved one (None where most seeds did not solve)."""
+  import numpy as np
+
+  groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+  for r in rows:
+    groups.setdefault((r["agent"], r["task"]), []).append(r)
+  out = []
+  for (agent, task), group in groups.items():
+    n, solved = len(group), [r for r in group if r["solved"]]
+    row = {"agent": agent, "task": task, "seeds": [r.get("seed") for r in group],
+           "solved_seeds": len(solved), "solved": 2 * len(solved) > n,
+           "status": ", ".join(sorted({r["status"] for r in group}))}
+    times = sorted(r["time_to_solve_s"] for r in solved)
+    row["time_to_solve_s"] = (float(np.median(times + [float("inf")] * (n - len(solved))))
+                              if row["solved"] else None)
+    row["time_to_solve_s_range"] = [times[0], times[-1]] if solved and len(solved) == n else (
+        [times[0], None] if solved else None)
+    for key in ("env_steps", "best_success_rate", "final_error_median", "compile_chunk_s",
+                "mjx_check_success_rate", "evaluations"):
+      values = [r[key] for r in group if r.get(key) is not None]
+      row[key] = float(np.median(values)) if values else None
+      row[f"{key}_range"] = [min(values), max(values)] if values else None
+    if row["env_steps"] is not None:
+      row["env_steps"] = int(row["env_steps"])
+    out.append(row)
+  return out
+
+
 def _load() -> str:
   try:
     with open("/proc/loadavg") as f:
@@ -412,6 +452,9 @@ def main(argv: Optional[list[str]] = None) -> int:
   parser.add_argument("--merge", action="store_true",
                       help="replace only these runs' rows in an existing --out (same cap, eval "
                            "interval and backend), keeping the others")
+  parser.add_argument("--seeds", default="0,1,2",
+                      help="comma-separated training seeds (the agent config's `seed`), one run "
+                           "each; the table gives the median and range over them")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                       help="override a field of the agents' configs (repeatable), e.g. "
                            "--set num_envs=256 --set 'hidden_sizes=(64, 64)'")
@@ -435,8 +478,16 @@ def main(argv: Optional[list[str]] = None) -> int:
   for t in tasks:
     if t not in TASKS:
       parser.error(f"--tasks: got {t!r}, allowed {TASKS}")
+  try:
+    seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+  except ValueError:
+    parser.error(f"--seeds: got {args.seeds!r}, expected comma-separated integers, e.g. 0,1,2")
+  if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+    parser.error(f"--seeds: got {args.seeds!r}, expected distinct integers >= 0, e.g. 0,1,2")
   try:  # checked here, before any run starts
     overrides = parse_overrides(args.set)
+    if "seed" in overrides:
+      raise ValueError("--set seed=...: the training seeds are --seeds")
     for a in agents:
       for t in tasks:
         agent_config(a, t, overrides)
@@ -464,34 +515,40 @@ def main(argv: Optional[list[str]] = None) -> int:
              "cpu_count": os.cpu_count(), "python": platform.python_version(),
              "load_at_start": _load()}
   runs = []
-  jobs = [("classical", t) for t in tasks if not args.no_classical]
-  jobs += [(a, t) for a in agents for t in tasks]
-  for agent, task in jobs:
+  # The classical controller has no training seed: one run per task.
+  jobs = [("classical", t, None) for t in tasks if not args.no_classical]
+  jobs += [(a, t, seed) for a in agents for t in tasks for seed in seeds]
+  for agent, task, seed in jobs:
     load = _load()
-    print(f"[{time.strftime('%H:%M:%S')}] {agent} on {task} (load {load}) ...", flush=True)
+    print(f"[{time.strftime('%H:%M:%S')}] {agent} on {task}"
+          f"{'' if seed is None else f', seed {seed}'} (load {load}) ...", flush=True)
+    run_overrides = {} if seed is None else {**overrides, "seed": seed}
     run = run_one(agent, task, args.cap, args.eval_interval, args.backend,
-                  work / f"{agent}_{task}.json", overrides if agent != "classical" else {})
+                  work / f"{agent}_{task}_{seed}.json", run_overrides)
+    run["seed"] = seed
     run["load_before"], run["load_after"] = load, _load()
     run["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
-    run["overrides"] = overrides if agent != "classical" else {}
+    run["overrides"] = run_overrides
     runs.append(run)
     row = summarize(run)
     print(f"  solved={row['solved']} time={row['time_to_solve_s']} "
           f"best={row['best_success_rate']} status={row['status']}", flush=True)
   machine["load_at_end"] = _load()
 
-  if earlier is not None:
+  if earlier is not None:  # a merged (agent, task) replaces all of its earlier seeds
     new = {(r["agent"], r["task"]) for r in runs}
     runs = [r for r in earlier["runs"] if (r["agent"], r["task"]) not in new] + runs
     order = {a: i for i, a in enumerate(("classical",) + AGENTS + OPTIONAL_AGENTS)}
-    runs.sort(key=lambda r: (order.get(r["agent"], len(order)), TASKS.index(r["task"])))
+    runs.sort(key=lambda r: (order.get(r["agent"], len(order)), TASKS.index(r["task"]),
+                             r.get("seed") or 0))
     machine = {**earlier["machine"], "merged": earlier["machine"].get("merged", []) + [
         {**machine, "runs": sorted(f"{a} {t}" for a, t in new)}]}
-  rows = [summarize(r) for r in runs]
-  result = {"task_spec": "TASK_SPEC v1: solved = >= 90% of 256 deterministic episodes",
+  seed_rows = [{**summarize(r), "seed": r.get("seed")} for r in runs]
+  rows = aggregate(seed_rows)
+  result = {"task_spec": "TASK_SPEC v2: solved = >= 90% of 256 deterministic episodes",
             "cap_s": args.cap, "eval_interval_s": args.eval_interval, "backend": args.backend,
             "machine": machine,
-            "rows": rows, "runs": runs}
+            "rows": rows, "seed_rows": seed_rows, "runs": runs}
   tmp = out.with_suffix(".tmp")
   tmp.write_text(json.dumps(result, indent=1, default=float))
   os.replace(tmp, out)  # a failed write leaves earlier results untouched
@@ -501,22 +558,29 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 
 def print_table(rows: list[dict[str, Any]], cap: float, machine: dict[str, Any]) -> None:
-  def fmt(v, spec):
+  """The aggregated rows (`aggregate`): each figure's median over the seeds and, where there
+  are several, its range in brackets."""
+  def fmt(r, key, spec, width):
+    v, span = r.get(key), r.get(f"{key}_range")
     text = format(v, spec) if v is not None else "-"
-    width = int("".join(c for c in spec.split(".")[0] if c.isdigit()) or 0)
+    if span and len(r.get("seeds") or []) > 1 and span[0] != span[1]:
+      text += " [" + "-".join(format(x, spec) if x is not None else ">cap" for x in span) + "]"
     return text.rjust(width)
 
   print(f"\nTime to solve (cap {cap:.0f} s; {machine['cpu_count']} CPU cores; load "
-        f"{machine['load_at_start']} -> {machine['load_at_end']})")
-  head = (f"{'agent':<10} {'task':<6} {'solved':<6} {'time s':>7} {'env steps':>11} "
-          f"{'best succ':>9} {'err med':>9} {'compile s':>9} {'mjx succ':>8}  status")
+        f"{machine['load_at_start']} -> {machine['load_at_end']}); medians over the seeds "
+        "[range]")
+  head = (f"{'agent':<22} {'task':<13} {'solved':>6} {'time s':>17} {'env steps':>25} "
+          f"{'best succ':>19} {'err med':>21} {'compile s':>15} {'mjx succ':>8}  status")
   print(head)
   print("-" * len(head))
   for r in rows:
-    print(f"{r['agent']:<10} {r['task']:<6} {str(r['solved']):<6} "
-          f"{fmt(r['time_to_solve_s'], '7.1f')} {fmt(r['env_steps'], '11,d')} "
-          f"{fmt(r['best_success_rate'], '9.3f')} {fmt(r['final_error_median'], '9.4f')} "
-          f"{fmt(r['compile_chunk_s'], '9.1f')} {fmt(r['mjx_check_success_rate'], '8.3f')}  "
+    n = len(r.get("seeds") or [None])
+    print(f"{r['agent']:<22} {r['task']:<13} {r['solved_seeds']:>4}/{n} "
+          f"{fmt(r, 'time_to_solve_s', '.1f', 17)} {fmt(r, 'env_steps', ',.0f', 25)} "
+          f"{fmt(r, 'best_success_rate', '.3f', 19)} {fmt(r, 'final_error_median', '.4f', 21)} "
+          f"{fmt(r, 'compile_chunk_s', '.1f', 15)} "
+          f"{format(r['mjx_check_success_rate'], '.3f') if r['mjx_check_success_rate'] is not None else '-':>8}  "
           f"{r['status']}")
 
 

@@ -94,3 +94,47 @@ def test_merge_replaces_only_the_rerun_rows(tts, tmp_path, monkeypatch):
   with pytest.raises(SystemExit):
     tts.main(["--agents", "sac", "--cap", "60", "--merge", "--out", str(out)])
   assert out.read_text() == before
+
+
+def test_seeds_run_one_process_each_and_the_row_is_their_median_and_range(tts, tmp_path,
+                                                                           monkeypatch):
+  times = {0: 30.0, 1: 50.0, 2: None}  # seed 2 never solves
+  seen = []
+
+  def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides):
+    seen.append((agent, overrides.get("seed")))
+    t = times[overrides["seed"]] if agent != "classical" else 1.0
+    curve = [dict(wall_s=t or 60.0, env_steps=int(10 * (t or 60)), success_rate=0.95 if t else
+                  0.5, final_error_median=0.01 if t else 0.2)]
+    return {"agent": agent, "task": task, "status": "ok", "curve": curve}
+
+  monkeypatch.setattr(tts, "run_one", run_one)
+  out = tmp_path / "tts.json"
+  assert tts.main(["--agents", "ppo", "--tasks", "reach", "--out", str(out)]) == 0
+  assert seen == [("classical", None), ("ppo", 0), ("ppo", 1), ("ppo", 2)]
+  import json
+  result = json.loads(out.read_text())
+  ppo = next(r for r in result["rows"] if r["agent"] == "ppo")
+  assert ppo["seeds"] == [0, 1, 2] and ppo["solved_seeds"] == 2 and ppo["solved"]
+  assert ppo["time_to_solve_s"] == 50.0  # median of 30, 50 and "slower than both"
+  assert ppo["time_to_solve_s_range"] == [30.0, None]  # one seed did not solve
+  assert ppo["env_steps"] == 500 and ppo["env_steps_range"] == [300, 600]
+  assert [r["seed"] for r in result["seed_rows"] if r["agent"] == "ppo"] == [0, 1, 2]
+  # Seeds are validated before any run; a seed in --set is refused (it is --seeds).
+  seen.clear()
+  for bad in (["--seeds", "0,x"], ["--seeds", "1,1"], ["--seeds", "-1"], ["--set", "seed=3"]):
+    with pytest.raises(SystemExit) as e:
+      tts.main(["--agents", "ppo", "--out", str(out), *bad])
+    assert e.value.code == 2
+  assert seen == []
+
+
+def test_a_majority_of_unsolved_seeds_leaves_no_median_time(tts):
+  rows = [dict(agent="sac", task="seed", seed=s, solved=s == 0, time_to_solve_s=40.0 if s == 0
+               else None, env_steps=100, best_success_rate=0.9 if s == 0 else 0.4,
+               final_error_median=0.02, compile_chunk_s=5.0, mjx_check_success_rate=None,
+               evaluations=3, status="ok") for s in range(3)]
+  (row,) = tts.aggregate(rows)
+  assert row["solved_seeds"] == 1 and not row["solved"] and row["time_to_solve_s"] is None
+  assert row["best_success_rate"] == 0.4 and row["best_success_rate_range"] == [0.4, 0.9]
+  assert row["mjx_check_success_rate"] is None
