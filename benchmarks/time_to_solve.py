@@ -517,12 +517,15 @@ def main(argv: Optional[list[str]] = None) -> int:
   runs = []
   # The classical controller has no training seed: one run per task.
   jobs = [("classical", t, None) for t in tasks if not args.no_classical]
-  jobs += [(a, t, seed) for a in agents for t in tasks for seed in seeds]
+  # Nor does the DMP alone (its actor never moves: every seed evaluates the same DMP).
+  jobs += [(a, t, None if a == "dmp" else seed) for a in agents for t in tasks
+           for seed in (seeds[:1] if a == "dmp" else seeds)]
   for agent, task, seed in jobs:
     load = _load()
     print(f"[{time.strftime('%H:%M:%S')}] {agent} on {task}"
           f"{'' if seed is None else f', seed {seed}'} (load {load}) ...", flush=True)
-    run_overrides = {} if seed is None else {**overrides, "seed": seed}
+    run_overrides = {} if agent == "classical" else {
+        **overrides, **({} if seed is None else {"seed": seed})}
     run = run_one(agent, task, args.cap, args.eval_interval, args.backend,
                   work / f"{agent}_{task}_{seed}.json", run_overrides)
     run["seed"] = seed

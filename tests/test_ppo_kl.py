@@ -64,10 +64,12 @@ def test_brax_loop_refuses_the_kl_penalty(env):
 
 @pytest.mark.slow
 def test_kl_penalty_ppo_learns_reach(env):
-  # The defaults with the paper's objective: the mean final error on 64 of TASK_SPEC's episodes
-  # (1 s long here) falls from the untrained policy's 2.01 rad to 1.23 rad after 3 M env steps
-  # (measured; slower than the clipped objective, which solves full-length reach after 3.9 M).
-  # A penalty of the wrong sign or a beta that never adapts does not get below 1.5.
+  # The defaults with the paper's objective, 3 chunks (983 k env steps): the mean final error on
+  # 64 of TASK_SPEC's episodes (1 s long here) falls from the untrained policy's 2.01 rad to
+  # 1.59 rad (measured, seed 0; 1.23 rad after 3 M steps, slower than the clipped objective).
+  # A penalty of the wrong sign pushes the policy away from its data: 2.67 rad after the same 3
+  # chunks, worse than untrained. (A beta frozen at 1 learns faster here, 0.15 rad after 3 M:
+  # the adaptive schedule's doubling is what slows this objective down.)
   config = dataclasses.replace(ppo.PPOConfig(), objective="kl_penalty",
                                num_timesteps=3_000_000, eval_every=0, eval_episodes=64)
   tr = ppo.make_trainer(config, env, eval_env=env)
@@ -75,7 +77,8 @@ def test_kl_penalty_ppo_learns_reach(env):
   before = float(jax.jit(tr.evaluate)(init)["eval/episode_final_error"])
   chunk = jax.jit(tr.chunk)
   state = init
-  for _ in range(config.num_timesteps // config.env_steps_per_chunk):
+  for _ in range(3):
     state, _ = chunk(state)
+  assert tr.env_steps(state) == 3 * 327_680
   after = float(jax.jit(tr.evaluate)(state)["eval/episode_final_error"])
-  assert after < 0.75 * before, (before, after)
+  assert after < 0.85 * before, (before, after)

@@ -49,6 +49,7 @@ of the physics state, so it resets with it under any auto-reset wrapper.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple, Optional
 
@@ -325,6 +326,15 @@ class Outcome(NamedTuple):
   peak_contact_force: jax.Array  # [] largest contact normal force over the episode, N
 
 
+@functools.cache
+def _mjx_step():
+  """`mjx.step` behind a `jit` of a fixed function: tracing an env step again with the same
+  model structure and shapes (a new env of the same task) reuses JAX's cached jaxpr of MJX's
+  step instead of running its Python again; XLA inlines the call."""
+  from mujoco import mjx
+  return jax.jit(mjx.step)
+
+
 class _Backend:
   """The physics backend: `mjx` or `fused`, both with MJX's `put_model`/`make_data`/`step`."""
 
@@ -332,9 +342,11 @@ class _Backend:
     if name == "mjx":
       from mujoco import mjx
       self.module = mjx
+      self.step = _mjx_step()
     else:
       from sea_jax.sim import fused
       self.module = fused
+      self.step = fused.step
     self.model = self.module.put_model(m)
 
   def with_system(self, idx: model_lib.ArmIndex, sys: SeaSystem, linear: np.ndarray):
@@ -400,7 +412,7 @@ class SeaEnv(Env):
   def physics_step(self, physics, data):
     """One physics step of the backend (a hook: a task may also record per-step quantities in
     `data`, e.g. the insert task's peak contact force)."""
-    return self._backend.module.step(physics, data)
+    return self._backend.step(physics, data)
 
   def final_outcome(self, state: State) -> "Outcome":
     """TASK_SPEC's outcome of an episode that ended in `state` (its last control step).

@@ -453,6 +453,13 @@ def gravity_torque(geom: ArmGeometry, q: jax.Array) -> jax.Array:
   Returns:
     `[..., n]` gravity torque.
   """
+  return _gravity_torque(geom, q)
+
+
+@jax.jit
+def _gravity_torque(geom: ArmGeometry, q: jax.Array) -> jax.Array:
+  # Behind a `jit` of a fixed function: tracing it again with the same geometry structure and
+  # shapes (every env step, every new env) reuses JAX's cached jaxpr of the gradient.
   fn = jax.grad(lambda qq: potential_energy(geom, qq))
   for _ in range(q.ndim - 1):
     fn = jax.vmap(fn)

@@ -57,6 +57,7 @@ that one).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Sequence, Union
 
@@ -1104,7 +1105,16 @@ def step(model: Model, data: Data) -> Data:
   Returns:
     The data after one step of `model.opt.timestep`.
   """
-  return _partitioned(_step, model, data) if model.partition else _step(model, data)
+  return _partitioned_call(_step, model, data) if model.partition else _step(model, data)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _partitioned_call(fn, model: Model, data: Data):
+  """`_partitioned` behind a `jit` of a fixed function: tracing the step again with the same
+  structure and shapes (a new env, the same task) reuses JAX's cached jaxpr of it (and of its
+  `vmap`) instead of re-evaluating the whole partitioned jaxpr equation by equation; XLA inlines
+  the call, so the compiled program is the same."""
+  return _partitioned(fn, model, data)
 
 
 def _dof_qposadr(t: _Tree) -> list:
