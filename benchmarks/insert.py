@@ -41,7 +41,6 @@ import time
 import jax
 import jax.numpy as jnp
 import mujoco
-import mujoco.rollout
 import numpy as np
 import tyro
 
@@ -197,26 +196,11 @@ def _ctrl(m: mujoco.MjModel, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def bench_native(m: mujoco.MjModel, n: int, cfg: InsertBenchConfig) -> dict:
-  """Native MuJoCo C via `mujoco.rollout` on all cores."""
+  """Native MuJoCo C via `mujoco.rollout` on all cores (`throughput.native_rate`)."""
   rng = np.random.default_rng(0)
-  nthread = os.cpu_count() or 1
   nstep = int(np.clip(100_000 // n, 50, 1_000))
-  d = mujoco.MjData(m)
-  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-  state0 = np.zeros((n, mujoco.mj_stateSize(m, spec)))
-  for i, qpos in enumerate(_starts(m, n, rng)):
-    d.qpos[:] = qpos
-    mujoco.mj_getState(m, d, state0[i], spec)
-  control = np.repeat(_ctrl(m, n, rng)[:, None, :], nstep, axis=1)
-  datas = [mujoco.MjData(m) for _ in range(nthread)]
-  out = np.zeros((n, nstep, state0.shape[1]))
-  timing = throughput.BenchConfig(seconds=cfg.seconds, repeats=cfg.repeats)
-  with mujoco.rollout.Rollout(nthread=nthread) as pool:
-    run = lambda: pool.rollout([m] * n, datas, state0, control, state=out)
-    run()
-    rate, calls = throughput._best_rate(run, n * nstep, timing.seconds, timing.repeats)
-  return {"physics_steps_per_s": rate, "compile_s": 0.0, "calls": calls, "threads": nthread,
-          "finite": bool(np.all(np.isfinite(out)))}
+  return throughput.native_rate(m, _starts(m, n, rng), _ctrl(m, n, rng), nstep, cfg.seconds,
+                                cfg.repeats)
 
 
 def bench_mjx(m: mujoco.MjModel, n: int, cfg: InsertBenchConfig) -> dict:

@@ -136,18 +136,20 @@ def _torques(m: mujoco.MjModel, n: int, rng: np.random.Generator) -> np.ndarray:
   return rng.uniform(-30, 30, (n, m.nu))
 
 
-def bench_native(m: mujoco.MjModel, n: int, cfg: BenchConfig) -> dict:
-  """MuJoCo C via `mujoco.rollout` on all cores, `nstep` physics steps per call."""
-  rng = np.random.default_rng(0)
+def native_rate(m: mujoco.MjModel, qpos: np.ndarray, ctrl: np.ndarray, nstep: int,
+                seconds: float, repeats: int) -> dict:
+  """Physics steps/s of MuJoCo C through `mujoco.rollout` on all cores: `len(qpos)` envs from
+  `qpos [n, nq]` at rest under constant `ctrl [n, nu]`, `nstep` physics steps per call, the best
+  of `repeats` windows of `seconds` (`benchmarks/insert.py` uses it too)."""
+  n = len(qpos)
   nthread = os.cpu_count() or 1
-  nstep = int(np.clip(200_000 // n, 100, 2_000))
   d = mujoco.MjData(m)
   spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
   state0 = np.zeros((n, mujoco.mj_stateSize(m, spec)))
-  for i, qpos in enumerate(_initial_qpos(m, n, rng)):
-    d.qpos[:] = qpos
+  for i, q in enumerate(qpos):
+    d.qpos[:] = q
     mujoco.mj_getState(m, d, state0[i], spec)
-  control = np.repeat(_torques(m, n, rng)[:, None, :], nstep, axis=1)
+  control = np.repeat(ctrl[:, None, :], nstep, axis=1)
   datas = [mujoco.MjData(m) for _ in range(nthread)]
   out = np.zeros((n, nstep, state0.shape[1]))
   with mujoco.rollout.Rollout(nthread=nthread) as pool:
@@ -155,10 +157,20 @@ def bench_native(m: mujoco.MjModel, n: int, cfg: BenchConfig) -> dict:
     t0 = time.perf_counter()
     run()
     setup = time.perf_counter() - t0
-    rate, calls = _best_rate(run, n * nstep, cfg.seconds, cfg.repeats)
-  assert np.all(np.isfinite(out))
+    rate, calls = _best_rate(run, n * nstep, seconds, repeats)
   return {"physics_steps_per_s": rate, "compile_s": 0.0, "first_call_s": setup, "calls": calls,
-          "threads": nthread, "nstep_per_call": nstep}
+          "threads": nthread, "nstep_per_call": nstep, "finite": bool(np.all(np.isfinite(out)))}
+
+
+def bench_native(m: mujoco.MjModel, n: int, cfg: BenchConfig) -> dict:
+  """MuJoCo C via `mujoco.rollout` on all cores (`native_rate`) from random start states under
+  random torques."""
+  rng = np.random.default_rng(0)
+  nstep = int(np.clip(200_000 // n, 100, 2_000))
+  result = native_rate(m, _initial_qpos(m, n, rng), _torques(m, n, rng), nstep, cfg.seconds,
+                       cfg.repeats)
+  assert result["finite"]
+  return result
 
 
 def _bench_jax(fn, args, n: int, cfg: BenchConfig, physics_per_call: int) -> dict:

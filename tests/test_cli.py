@@ -22,6 +22,7 @@ import jax
 import numpy as np
 import pytest
 
+import workers
 from sea_jax.app import cli, runs, session
 from sea_jax.envs import evaluation
 
@@ -53,13 +54,6 @@ def _run(argv, capsys):
   code = cli.main([str(a) for a in argv])
   out, err = capsys.readouterr()
   return code, out, err
-
-
-def _subprocess_env():
-  env = dict(os.environ)
-  env["SEA_JAX_CACHE_DIR"] = jax.config.jax_compilation_cache_dir or "off"
-  env.pop("SEA_JAX_DEBUG", None)
-  return env
 
 
 def _digest(run_dir):
@@ -192,7 +186,7 @@ def test_ctrl_c_writes_a_checkpoint_and_exits_130(runs_dir, capsys):
   argv[argv.index("--ddpg.eval-every") + 1] = "0"
   proc = subprocess.Popen(
       [sys.executable, "-m", "sea_jax.app.cli", *argv, "--runs-dir", str(runs_dir), "--name", name],
-      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_subprocess_env(), cwd=REPO)
+      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=workers.cli_env(), cwd=REPO)
   metrics = runs_dir / name / runs.METRICS_FILE
   try:
     deadline = time.monotonic() + 240
@@ -451,7 +445,7 @@ def test_new_run_never_reuses_a_directory(ddpg_run, runs_dir, capsys):
 def test_subprocess_errors_and_missing_gl_backend(ddpg_run):
   """The real process: exit code 2 and one line, no traceback; and without any OpenGL backend
   (`MUJOCO_GL=osmesa` where OSMesa is absent) `render` says what to install."""
-  env = _subprocess_env()
+  env = workers.cli_env()
   proc = subprocess.run([sys.executable, "-m", "sea_jax.app.cli", "train", "--bogus"], env=env,
                         capture_output=True, text=True, timeout=120, cwd=REPO)
   assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr

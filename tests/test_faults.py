@@ -17,9 +17,9 @@ import subprocess
 import sys
 import time
 
-import jax
 import pytest
 
+import workers
 from sea_jax.app import cli, runs, session
 from sea_jax.sim import render
 
@@ -372,14 +372,6 @@ def test_a_config_the_trainer_refuses_is_one_line(run_dir, capsys, monkeypatch):
 # --------------------------------------------------------------------------------------------
 
 
-def _env():
-  env = dict(os.environ)
-  env["SEA_JAX_CACHE_DIR"] = jax.config.jax_compilation_cache_dir or "off"
-  for name in ("SEA_JAX_DEBUG", "TF_CPP_MIN_LOG_LEVEL"):  # as in a fresh shell (jax sets the
-    env.pop(name, None)  # latter in this process)
-  return env
-
-
 def test_second_ctrl_c_aborts_within_a_second_inside_a_chunk(tmp_path):
   # Chunks of 4000 vectorized steps: seconds each, so both presses land inside one chunk.
   argv = [a for a in DDPG]
@@ -387,7 +379,7 @@ def test_second_ctrl_c_aborts_within_a_second_inside_a_chunk(tmp_path):
   argv[argv.index("--ddpg.num-timesteps") + 1] = "10000000"
   proc = subprocess.Popen(
       [sys.executable, "-m", "sea_jax.app.cli", *argv, "--runs-dir", str(tmp_path), "--name", "r"],
-      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=REPO)
+      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=workers.cli_env(), cwd=REPO)
   metrics = tmp_path / "r" / runs.METRICS_FILE
   saved = tmp_path / "r" / "checkpoints" / "1" / runs.CHECKSUM_FILE  # checkpoint 1 is complete
   try:
@@ -468,7 +460,7 @@ def test_the_process_prints_one_line_for_a_damaged_checkpoint(run_dir):
   meta_file.write_text(json.dumps(meta))
   before = _digest(run_dir)
   proc = subprocess.run([sys.executable, "-m", "sea_jax.app.cli", "eval", str(run_dir),
-                         "--episodes", "4"], capture_output=True, text=True, env=_env(),
+                         "--episodes", "4"], capture_output=True, text=True, env=workers.cli_env(),
                         timeout=300, cwd=REPO)
   line = _one_line(proc.returncode, proc.stderr, "eval")
   assert "checkpoints/3 is damaged" in line and "--fallback" in line

@@ -31,6 +31,19 @@ def worker_env(out: os.PathLike | str, devices: int) -> dict[str, str]:
   return env
 
 
+def cli_env() -> dict[str, str]:
+  """The environment of a `sea-jax` subprocess in a test: this session's compilation cache
+  (`SEA_JAX_CACHE_DIR`), and as in a fresh shell otherwise (no `SEA_JAX_DEBUG`; no
+  `TF_CPP_MIN_LOG_LEVEL`, which jax sets in this process)."""
+  import jax
+
+  env = dict(os.environ)
+  env["SEA_JAX_CACHE_DIR"] = jax.config.jax_compilation_cache_dir or "off"
+  for name in ("SEA_JAX_DEBUG", "TF_CPP_MIN_LOG_LEVEL"):
+    env.pop(name, None)
+  return env
+
+
 def run_local(code: str, out: os.PathLike | str, devices: int, timeout: float) -> None:
   """Runs `code` in one process with `devices` local devices; fails the test if it fails."""
   def run():

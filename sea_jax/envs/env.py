@@ -49,7 +49,6 @@ of the physics state, so it resets with it under any auto-reset wrapper.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import NamedTuple, Optional
 
@@ -150,8 +149,7 @@ class RewardScales:
   """Raw: 1 while TASK_SPEC's success test holds."""
 
   def __post_init__(self):
-    for f in dataclasses.fields(self):  # any sign: a term can be a reward or a penalty
-      validate.real(f.name, getattr(self, f.name))
+    validate.every_field_real(self)  # any sign: a term can be a reward or a penalty
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,8 +171,7 @@ class InsertRewardScales:
   """Raw: 1 while the insert success test holds."""
 
   def __post_init__(self):
-    for f in dataclasses.fields(self):  # any sign: a term can be a reward or a penalty
-      validate.real(f.name, getattr(self, f.name))
+    validate.every_field_real(self)  # any sign: a term can be a reward or a penalty
 
 
 @dataclasses.dataclass(frozen=True)
@@ -326,15 +323,6 @@ class Outcome(NamedTuple):
   peak_contact_force: jax.Array  # [] largest contact normal force over the episode, N
 
 
-@functools.cache
-def _mjx_step():
-  """`mjx.step` behind a `jit` of a fixed function: tracing an env step again with the same
-  model structure and shapes (a new env of the same task) reuses JAX's cached jaxpr of MJX's
-  step instead of running its Python again; XLA inlines the call."""
-  from mujoco import mjx
-  return jax.jit(mjx.step)
-
-
 class _Backend:
   """The physics backend: `mjx` or `fused`, both with MJX's `put_model`/`make_data`/`step`."""
 
@@ -342,11 +330,9 @@ class _Backend:
     if name == "mjx":
       from mujoco import mjx
       self.module = mjx
-      self.step = _mjx_step()
     else:
       from sea_jax.sim import fused
       self.module = fused
-      self.step = fused.step
     self.model = self.module.put_model(m)
 
   def with_system(self, idx: model_lib.ArmIndex, sys: SeaSystem, linear: np.ndarray):
@@ -412,7 +398,7 @@ class SeaEnv(Env):
   def physics_step(self, physics, data):
     """One physics step of the backend (a hook: a task may also record per-step quantities in
     `data`, e.g. the insert task's peak contact force)."""
-    return self._backend.step(physics, data)
+    return self._backend.module.step(physics, data)
 
   def final_outcome(self, state: State) -> "Outcome":
     """TASK_SPEC's outcome of an episode that ended in `state` (its last control step).
@@ -598,22 +584,22 @@ class SeaEnv(Env):
     return sum(scales[k] * v for k, v in terms.items()), terms
 
   def _metrics(self, data, goal, ctrl, blowup, bad_action, clipped, terms) -> dict[str, jax.Array]:
+    """The step's metrics: the task's (`task_metrics`), then the action's and the reward's."""
+    metrics = self.task_metrics(data, goal)
+    metrics.update({"max_torque": jnp.max(jnp.abs(ctrl)), "blowup": blowup,
+                    "bad_action": bad_action, "clipped_action": clipped})
+    metrics.update({f"reward/{k}": v for k, v in terms.items()})
+    return metrics
+
+  def task_metrics(self, data, goal) -> dict[str, jax.Array]:
+    """The task's metrics of a step (a hook: a task with another success test gives its own).
+
+    Per step; Brax's evaluator sums these over an episode, so the last-step-only ones (`success`,
+    `final_error`) sum to the episode's TASK_SPEC outcome.
+    """
     s = self.joint_state(data)
     err = jnp.abs(wrap_error(s["q"], goal))
     ok = success(s["q"], s["qvel"], goal).astype(float)
     last = (self.step_index(data) >= self.config.horizon).astype(float)
-    metrics = {
-        # Per step; Brax's evaluator sums these over an episode, so the last-step-only ones
-        # (success, final_error) sum to the episode's TASK_SPEC outcome.
-        "success": ok * last,
-        "final_error": jnp.max(err) * last,
-        "within_tolerance": ok,
-        "max_error": jnp.max(err),
-        "error_0": err[0], "error_1": err[1], "error_2": err[2],
-        "max_torque": jnp.max(jnp.abs(ctrl)),
-        "blowup": blowup,
-        "bad_action": bad_action,
-        "clipped_action": clipped,
-    }
-    metrics.update({f"reward/{k}": v for k, v in terms.items()})
-    return metrics
+    return {"success": ok * last, "final_error": jnp.max(err) * last, "within_tolerance": ok,
+            "max_error": jnp.max(err), "error_0": err[0], "error_1": err[1], "error_2": err[2]}

@@ -273,27 +273,17 @@ class InsertEnv(env_lib.SeaEnv):
     scales = self.config.insert.reward_scales
     return sum(getattr(scales, k) * v for k, v in terms.items()), terms
 
-  def _metrics(self, data, goal, ctrl, blowup, bad_action, clipped, terms) -> dict[str, jax.Array]:
+  def task_metrics(self, data, goal) -> dict[str, jax.Array]:
+    del goal  # the hole, displaced per episode, is the goal here
     tip = self.tip_position(data.qpos[self.index.q_qpos])
     ok = self._now_success(data).astype(float)
     last = (self.step_index(data) >= self.config.horizon).astype(float)
     top = self.config.insert.fixture.top_height
-    metrics = {
-        # Per step; the last-step-only ones sum over an episode to its outcome (as SeaEnv's).
-        "success": ok * last,
-        "final_error": self._shortfall(tip) * last,
-        "peak_contact_force": data.userdata[0] * last,
-        "within_tolerance": ok,
-        "depth": top - tip[2],
-        "lateral_error": jnp.linalg.norm(tip[:2] - self.hole_xy(data)),
-        "contact_force": data.userdata[1],
-        "max_torque": jnp.max(jnp.abs(ctrl)),
-        "blowup": blowup,
-        "bad_action": bad_action,
-        "clipped_action": clipped,
-    }
-    metrics.update({f"reward/{k}": v for k, v in terms.items()})
-    return metrics
+    # Per step; the last-step-only ones sum over an episode to its outcome (as SeaEnv's).
+    return {"success": ok * last, "final_error": self._shortfall(tip) * last,
+            "peak_contact_force": data.userdata[0] * last, "within_tolerance": ok,
+            "depth": top - tip[2], "lateral_error": jnp.linalg.norm(tip[:2] - self.hole_xy(data)),
+            "contact_force": data.userdata[1]}
 
 
 def elbow_up_guess(tip: np.ndarray) -> np.ndarray:

@@ -57,7 +57,6 @@ that one).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import Sequence, Union
 
@@ -432,7 +431,7 @@ _KERNEL_COST = 40.0
 _PARTITION_ITERATIONS = 4
 _FREE_PRIMITIVES = frozenset({"slice", "squeeze", "broadcast_in_dim", "convert_element_type",
                               "reshape", "copy", "concatenate"})
-_PARTITION_CACHE: dict = {}
+_JAXPR_CACHE: dict = {}
 
 
 def _flatten_jaxpr(closed) -> tuple[list, list, list]:
@@ -527,18 +526,28 @@ def _partition(eqns: list, outvars: list) -> tuple[bool, ...]:
 
 
 def _partitioned(fn, model: Model, data: Data):
-  """Evaluates `fn(model, data)` with the materialization points of `_partition`."""
+  """Evaluates `fn(model, data)` with the materialization points of `_partition`.
+
+  The flattened jaxpr of `fn` and its cuts depend only on `fn`, the model's static structure
+  (the treedef) and the shapes and dtypes of the inputs: they are computed once per such key
+  (`_JAXPR_CACHE`), so that tracing the step again (a new env of the same task, another
+  evaluation) only binds the equations.
+  """
   leaves, treedef = jax.tree_util.tree_flatten((model, data))
   avals = tuple(jax.ShapeDtypeStruct(np.shape(x), jnp.result_type(x),
                                      weak_type=getattr(jax.typeof(x), "weak_type", False))
                 for x in leaves)
-  closed, out_shape = jax.make_jaxpr(
-      lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs)), return_shape=True)(*avals)
-  invars, outvars, eqns = _flatten_jaxpr(closed)
-  key = (fn, treedef, tuple((a.shape, str(a.dtype), a.weak_type) for a in avals))
-  cut = _PARTITION_CACHE.get(key)
-  if cut is None or len(cut) != len(eqns):
-    cut = _PARTITION_CACHE[key] = _partition(eqns, outvars)
+  key = (fn, treedef, tuple((a.shape, str(a.dtype), a.weak_type) for a in avals),
+         bool(jax.config.jax_enable_x64))
+  cached = _JAXPR_CACHE.get(key)
+  if cached is None:
+    closed, out_shape = jax.make_jaxpr(
+        lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs)), return_shape=True)(*avals)
+    invars, outvars, eqns = _flatten_jaxpr(closed)
+    cached = _JAXPR_CACHE[key] = (invars, outvars, eqns,
+                                  jax.tree_util.tree_structure(out_shape),
+                                  _partition(eqns, outvars))
+  invars, outvars, eqns, out_tree, cut = cached
 
   ones = {}
   env = dict(zip(invars, leaves))
@@ -553,8 +562,7 @@ def _partitioned(fn, model: Model, data: Data):
         ones[dtype] = (data.time * 0 + 1).astype(dtype)
       res = [r / ones[dtype] for r in res]
     env.update(zip(outs, res))
-  return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape),
-                                      [read(v) for v in outvars])
+  return jax.tree_util.tree_unflatten(out_tree, [read(v) for v in outvars])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1105,16 +1113,7 @@ def step(model: Model, data: Data) -> Data:
   Returns:
     The data after one step of `model.opt.timestep`.
   """
-  return _partitioned_call(_step, model, data) if model.partition else _step(model, data)
-
-
-@functools.partial(jax.jit, static_argnums=0)
-def _partitioned_call(fn, model: Model, data: Data):
-  """`_partitioned` behind a `jit` of a fixed function: tracing the step again with the same
-  structure and shapes (a new env, the same task) reuses JAX's cached jaxpr of it (and of its
-  `vmap`) instead of re-evaluating the whole partitioned jaxpr equation by equation; XLA inlines
-  the call, so the compiled program is the same."""
-  return _partitioned(fn, model, data)
+  return _partitioned(_step, model, data) if model.partition else _step(model, data)
 
 
 def _dof_qposadr(t: _Tree) -> list:

@@ -24,6 +24,7 @@ Public API:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 from typing import Any, Collection, Optional
@@ -112,6 +113,13 @@ def real(name: str, value: Any, low: Optional[float] = None, high: Optional[floa
     allowed = "None or a finite number" if optional else "a finite number"
     raise ValueError(f"{name}: got {value!r}, must be {allowed}"
                      f"{_bounds_text(low, high, low_open, high_open)}")
+
+
+def every_field_real(config: Any) -> None:
+  """Checks that every field of the dataclass `config` is a finite real number, of any sign
+  (e.g. the scales of a reward's terms, each a reward or a penalty); see `real`."""
+  for f in dataclasses.fields(config):
+    real(f.name, getattr(config, f.name))
 
 
 def reals(name: str, value: Any, shape: Optional[tuple[int, ...]] = None,
