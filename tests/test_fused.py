@@ -453,3 +453,25 @@ def test_contacts_allowed_when_disabled_or_filtered():
   assert d.ncon > 0
   with pytest.raises(NotImplementedError, match="contact.*'ball' and 'floor'|contact.*'floor' and 'ball'"):
     fused.put_model(m)
+
+
+def test_a_second_trace_of_the_same_structure_reuses_the_partitioned_jaxpr(monkeypatch):
+  # Tracing the step again (a new env of the same task) must not flatten and partition the
+  # jaxpr again: one cache entry per (step, model structure, shapes, x64), the same equations.
+  m = sea_model.make_model()
+  calls = []
+  real = fused._partition
+  monkeypatch.setattr(fused, "_partition", lambda *a: calls.append(1) or real(*a))
+  monkeypatch.setattr(fused, "_JAXPR_CACHE", {})
+  jaxprs = []
+  for _ in range(2):  # two models put from the same MjModel, as two envs do
+    model = fused.put_model(m)
+    data = fused.make_data(model)
+    jaxprs.append(str(jax.make_jaxpr(fused.step)(model, data)))
+  assert len(calls) == 1 and len(fused._JAXPR_CACHE) == 1
+  assert jaxprs[0] == jaxprs[1]
+  # Other shapes (a batch of data under vmap sees per-env shapes: the same key) and another
+  # model structure are other keys.
+  model2 = fused.put_model(_load("double_pendulum"))
+  jax.make_jaxpr(fused.step)(model2, fused.make_data(model2))
+  assert len(calls) == 2 and len(fused._JAXPR_CACHE) == 2
