@@ -81,7 +81,11 @@ def run_dir(base_run, tmp_path):
 
 
 def _largest_state_file(run_dir, chunk=3):
-  files = [p for p in (run_dir / "checkpoints" / str(chunk) / "state").rglob("*") if p.is_file()]
+  """The largest array data file of a checkpoint (OCDBT's `d/` files: damage there is damage
+  orbax must meet on restore; its `_sharding` or `_METADATA`, sometimes as large, it may not
+  read at all)."""
+  files = [p for p in (run_dir / "checkpoints" / str(chunk) / "state").rglob("*")
+           if p.is_file() and p.parent.name == "d"]
   return max(files, key=lambda p: p.stat().st_size)
 
 

@@ -467,11 +467,12 @@ def test_a_second_trace_of_the_same_structure_reuses_the_partitioned_jaxpr(monke
   for _ in range(2):  # two models put from the same MjModel, as two envs do
     model = fused.put_model(m)
     data = fused.make_data(model)
-    jaxprs.append(str(jax.make_jaxpr(fused.step)(model, data)))
+    # A new function each time: JAX's own trace cache (keyed on the function) must not answer.
+    jaxprs.append(str(jax.make_jaxpr(lambda mm, dd: fused.step(mm, dd))(model, data)))
   assert len(calls) == 1 and len(fused._JAXPR_CACHE) == 1
   assert jaxprs[0] == jaxprs[1]
   # Other shapes (a batch of data under vmap sees per-env shapes: the same key) and another
   # model structure are other keys.
   model2 = fused.put_model(_load("double_pendulum"))
-  jax.make_jaxpr(fused.step)(model2, fused.make_data(model2))
+  jax.make_jaxpr(lambda mm, dd: fused.step(mm, dd))(model2, fused.make_data(model2))
   assert len(calls) == 2 and len(fused._JAXPR_CACHE) == 2
