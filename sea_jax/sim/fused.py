@@ -423,7 +423,7 @@ class Data:
 # with each chosen value divided by a runtime 1: XLA never duplicates a divide into its consumers,
 # so that value becomes the output of its own kernel, and `x / 1` is exact, so results are those
 # of the plain expressions (up to where LLVM contracts a*b+c into a fused multiply-add). The cuts
-# are cached per model structure and dtype.
+# are cached with the flattened jaxpr, per step function, model structure, shapes and x64 mode.
 # ----------------------------------------------------------------------------------------------
 
 _KERNEL_COST = 40.0
