@@ -266,6 +266,11 @@ def worker(args: argparse.Namespace) -> None:
   state, _ = loop.run_chunks(trainer, start=time.monotonic(), hooks=hooks,
                              evaluate_fn=evaluate_fn, eval_at_start=False)
   curve.set(finished_s=curve.now())
+  if args.profile:  # outside the timed part: the last state's chunk, piece by piece
+    from sea_jax.agents import profiling
+    result = profiling.breakdown(trainer, state, evaluate_fn)
+    result["compile_chunk_s"] = curve.data.get("compile_chunk_s", result["compile_chunk_s"])
+    curve.set(breakdown=result)
   if args.backend != "mjx":
     # Outside the timed part: the final policy on the reference backend.
     mjx_env = make.make_env(dataclasses.replace(task_env.config, backend="mjx"))
@@ -344,6 +349,13 @@ def _jsonable(tree: Any) -> Any:
 # --------------------------------------------------------------------------------------------
 
 
+def episode_length(run: dict[str, Any]) -> int:
+  """Env steps of one training episode of a run (its env config's, or its task's default)."""
+  from sea_jax.envs import env as env_lib
+  return (run.get("env_config") or {}).get("episode_length") or env_lib.TASK_EPISODE_LENGTH[
+      run["task"]]
+
+
 def summarize(run: dict[str, Any]) -> dict[str, Any]:
   """The table row of a run's record."""
   from sea_jax.envs import evaluation
@@ -351,10 +363,12 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
   solved = [p for p in points if p["success_rate"] >= evaluation.SOLVE_RATE]
   best = max(points, key=lambda p: (p["success_rate"], -p["final_error_median"]), default=None)
   at = solved[0] if solved else (points[-1] if points else None)
+  steps = at["env_steps"] if at else None
   return {
       "agent": run["agent"], "task": run["task"], "solved": bool(solved),
       "time_to_solve_s": solved[0]["wall_s"] if solved else None,
-      "env_steps": at["env_steps"] if at else None,
+      "env_steps": steps,
+      "episodes": steps / episode_length(run) if steps is not None else None,
       "best_success_rate": best["success_rate"] if best else None,
       "final_error_median": best["final_error_median"] if best else None,
       "compile_chunk_s": run.get("compile_chunk_s"),
@@ -385,8 +399,8 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                               if row["solved"] else None)
     row["time_to_solve_s_range"] = [times[0], times[-1]] if solved and len(solved) == n else (
         [times[0], None] if solved else None)
-    for key in ("env_steps", "best_success_rate", "final_error_median", "compile_chunk_s",
-                "mjx_check_success_rate", "evaluations"):
+    for key in ("env_steps", "episodes", "best_success_rate", "final_error_median",
+                "compile_chunk_s", "mjx_check_success_rate", "evaluations"):
       values = [r[key] for r in group if r.get(key) is not None]
       row[key] = float(np.median(values)) if values else None
       row[f"{key}_range"] = [min(values), max(values)] if values else None
@@ -405,13 +419,14 @@ def _load() -> str:
 
 
 def run_one(agent: str, task: str, cap: float, eval_interval: float, backend: str,
-            curve_path: pathlib.Path, overrides: dict[str, Any]) -> dict[str, Any]:
+            curve_path: pathlib.Path, overrides: dict[str, Any], profile: bool = False
+            ) -> dict[str, Any]:
   """Starts the worker process of one run and waits for it (at most the cap and a grace)."""
   start = time.time()
   cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--agent", agent, "--task", task,
          "--cap", str(cap), "--eval-interval", str(eval_interval), "--backend", backend,
          "--curve", str(curve_path), "--overrides", json.dumps(overrides),
-         "--start", repr(start)]
+         "--start", repr(start)] + (["--profile"] if profile else [])
   env = dict(os.environ)
   env.pop("JAX_COMPILATION_CACHE_DIR", None)
   env["SEA_JAX_CACHE_DIR"] = "off"
@@ -455,6 +470,9 @@ def main(argv: Optional[list[str]] = None) -> int:
   parser.add_argument("--seeds", default="0,1,2",
                       help="comma-separated training seeds (the agent config's `seed`), one run "
                            "each; the table gives the median and range over them")
+  parser.add_argument("--profile", action="store_true",
+                      help="after each run (outside its timing), time one more chunk piece by "
+                           "piece (sea_jax.agents.profiling) and print a breakdown table")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                       help="override a field of the agents' configs (repeatable), e.g. "
                            "--set num_envs=256 --set 'hidden_sizes=(64, 64)'")
@@ -527,7 +545,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     run_overrides = {} if agent == "classical" else {
         **overrides, **({} if seed is None else {"seed": seed})}
     run = run_one(agent, task, args.cap, args.eval_interval, args.backend,
-                  work / f"{agent}_{task}_{seed}.json", run_overrides)
+                  work / f"{agent}_{task}_{seed}.json", run_overrides, args.profile)
     run["seed"] = seed
     run["load_before"], run["load_after"] = load, _load()
     run["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
@@ -556,6 +574,12 @@ def main(argv: Optional[list[str]] = None) -> int:
   tmp.write_text(json.dumps(result, indent=1, default=float))
   os.replace(tmp, out)  # a failed write leaves earlier results untouched
   print_table(rows, args.cap, machine)
+  profiled = [(f"{r['agent']} {r['task']} {r.get('seed')}", r["breakdown"]) for r in runs
+              if r.get("breakdown")]
+  if profiled:
+    from sea_jax.agents import profiling
+    print("\nTime per chunk by piece (the last state of each run; sea_jax.agents.profiling)")
+    print(profiling.format_breakdown(profiled))
   print(f"wrote {out}")
   return 0
 
@@ -574,6 +598,7 @@ def print_table(rows: list[dict[str, Any]], cap: float, machine: dict[str, Any])
         f"{machine['load_at_start']} -> {machine['load_at_end']}); medians over the seeds "
         "[range]")
   head = (f"{'agent':<22} {'task':<13} {'solved':>6} {'time s':>17} {'env steps':>25} "
+          f"{'episodes':>17} "
           f"{'best succ':>19} {'err med':>21} {'compile s':>15} {'mjx succ':>8}  status")
   print(head)
   print("-" * len(head))
@@ -581,6 +606,7 @@ def print_table(rows: list[dict[str, Any]], cap: float, machine: dict[str, Any])
     n = len(r.get("seeds") or [None])
     print(f"{r['agent']:<22} {r['task']:<13} {r['solved_seeds']:>4}/{n} "
           f"{fmt(r, 'time_to_solve_s', '.1f', 17)} {fmt(r, 'env_steps', ',.0f', 25)} "
+          f"{fmt(r, 'episodes', ',.0f', 17)} "
           f"{fmt(r, 'best_success_rate', '.3f', 19)} {fmt(r, 'final_error_median', '.4f', 21)} "
           f"{fmt(r, 'compile_chunk_s', '.1f', 15)} "
           f"{format(r['mjx_check_success_rate'], '.3f') if r['mjx_check_success_rate'] is not None else '-':>8}  "

@@ -66,6 +66,8 @@ def test_summary_row_is_the_first_solving_evaluation(tts):
                    dict(wall_s=40.0, env_steps=300, success_rate=0.95, final_error_median=0.02)]}
   row = tts.summarize(run)
   assert row["solved"] and row["time_to_solve_s"] == 30.0 and row["env_steps"] == 200
+  assert row["episodes"] == 200 / 500  # reach: 500 env steps an episode (TASK_SPEC)
+  assert tts.summarize({**run, "env_config": {"episode_length": 50}})["episodes"] == 4
   assert row["best_success_rate"] == 0.95 and row["mjx_check_success_rate"] == 0.93
   unsolved = tts.summarize({**run, "curve": run["curve"][:1]})
   assert not unsolved["solved"] and unsolved["time_to_solve_s"] is None
@@ -74,7 +76,7 @@ def test_summary_row_is_the_first_solving_evaluation(tts):
 
 def test_merge_replaces_only_the_rerun_rows(tts, tmp_path, monkeypatch):
   def fake_run(success):
-    def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides):
+    def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile):
       return {"agent": agent, "task": task, "status": "ok", "curve": [dict(
           wall_s=10.0, env_steps=1, success_rate=success, final_error_median=0.01)]}
     return run_one
@@ -101,7 +103,7 @@ def test_seeds_run_one_process_each_and_the_row_is_their_median_and_range(tts, t
   times = {0: 30.0, 1: 50.0, 2: None}  # seed 2 never solves
   seen = []
 
-  def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides):
+  def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile):
     seen.append((agent, overrides.get("seed")))
     t = times[overrides["seed"]] if agent != "classical" else 1.0
     curve = [dict(wall_s=t or 60.0, env_steps=int(10 * (t or 60)), success_rate=0.95 if t else
@@ -138,3 +140,26 @@ def test_a_majority_of_unsolved_seeds_leaves_no_median_time(tts):
   assert row["solved_seeds"] == 1 and not row["solved"] and row["time_to_solve_s"] is None
   assert row["best_success_rate"] == 0.4 and row["best_success_rate_range"] == [0.4, 0.9]
   assert row["mjx_check_success_rate"] is None
+
+
+def test_profile_asks_each_run_for_its_breakdown_and_prints_the_table(tts, tmp_path,
+                                                                      monkeypatch, capsys):
+  asked = []
+  breakdown = {"chunk_s": 1.0, "host_s": 0.1, "compile_chunk_s": 5.0, "compile_eval_s": 2.0,
+               "eval_s": 0.5, "env_steps_per_chunk": 1000,
+               "seconds": {"env": 0.7, "policy": 0.05, "update": 0.1, "replay": 0.05,
+                           "other": 0.1, "host": 0.1, "evaluation": 0.5}}
+
+  def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile):
+    asked.append(profile)
+    return {"agent": agent, "task": task, "status": "ok", "breakdown": breakdown, "curve": [
+        dict(wall_s=10.0, env_steps=1, success_rate=1.0, final_error_median=0.01)]}
+
+  monkeypatch.setattr(tts, "run_one", run_one)
+  out = tmp_path / "tts.json"
+  assert tts.main(["--agents", "ddpg", "--tasks", "seed", "--seeds", "0", "--no-classical",
+                   "--profile", "--out", str(out)]) == 0
+  assert asked == [True]
+  table = capsys.readouterr().out.split("Time per chunk by piece")[1]
+  (line,) = [l for l in table.splitlines() if l.startswith("ddpg seed 0")]
+  assert line.endswith("env")  # the bottleneck: 0.7 s of the chunk's 1.1 s

@@ -92,9 +92,10 @@ def runs_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ddpg_run(runs_dir):
-  """A finished tiny DDPG run (4 chunks), with TensorBoard and a checkpoint after every chunk."""
+  """A finished tiny DDPG run (4 chunks), with TensorBoard, a checkpoint after every chunk and
+  the time breakdown of one more chunk (--profile)."""
   code = cli.main([*DDPG, "--runs-dir", str(runs_dir), "--name", "ddpg", "--tensorboard",
-                   "--checkpoint-every", "1"])
+                   "--checkpoint-every", "1", "--profile"])
   assert code == 0
   return runs_dir / "ddpg"
 
@@ -135,6 +136,13 @@ def test_train_writes_config_metrics_checkpoints_and_events(ddpg_run):
 
   events = list(ddpg_run.glob("events.out.tfevents.*"))
   assert len(events) == 1 and events[0].stat().st_size > 100
+
+  # --profile: one more chunk piece by piece; the run itself did not move on (320 steps above).
+  profile = json.loads((ddpg_run / session.PROFILE_FILE).read_text())
+  assert profile["run"] == "ddpg reach" and profile["env_steps_per_chunk"] == 80
+  assert sum(profile["scopes"].values()) == pytest.approx(1.0)
+  assert min(profile["scopes"][k] for k in ("env", "policy", "update", "replay")) > 0
+  assert profile["compile_chunk_s"] > 0 and profile["eval_s"] > 0
 
 
 def test_resume_continues_exactly_ddpg(ddpg_run, runs_dir, capsys):

@@ -32,6 +32,7 @@ Public API:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
@@ -47,6 +48,7 @@ from sea_jax.envs import evaluation
 from sea_jax.sim import validate
 from sea_jax.agents import loop
 from sea_jax.agents import parallel
+from sea_jax.agents import profiling
 
 AXIS = parallel.AXIS
 Policy = loop.Policy
@@ -163,6 +165,7 @@ def make_learn(update: Callable[[Any, jax.Array], tuple[Any, dict[str, jax.Array
     `num_updates` updates in a `lax.scan` over `split(rng, num_updates)` and their metrics'
     means; otherwise the state unchanged and zeros.
   """
+  @functools.partial(profiling.scoped, profiling.UPDATE)
   def run(state, rng):
     state, metrics = jax.lax.scan(update, state, jax.random.split(rng, num_updates))
     return state, jax.tree.map(jnp.mean, metrics)

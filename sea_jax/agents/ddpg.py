@@ -65,6 +65,7 @@ from sea_jax.agents import base
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
+from sea_jax.agents import profiling
 from sea_jax.agents import replay
 
 Params = Any
@@ -425,6 +426,11 @@ def step_envs(env: Env, episode_length: int, action_repeat: int, env_state: EnvS
   Returns:
     The new states, the transitions, and which episodes ended and how.
   """
+  with jax.named_scope(profiling.ENV):
+    return _step_envs(env, episode_length, action_repeat, env_state, episode_steps, action, rng)
+
+
+def _step_envs(env, episode_length, action_repeat, env_state, episode_steps, action, rng):
   out = base.repeat_step(env, env_state, action, action_repeat)
   terminated = out.done & ~out.truncation
   truncated = (out.truncation | (episode_steps + action_repeat >= episode_length)) & ~terminated
@@ -574,7 +580,8 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
   def train_step(ts: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
     rng, k_noise, k_random, k_reset, k_learn = jax.random.split(ts.rng, 5)
     obs = ts.env_state.obs
-    action = nets.actor.apply(ts.actor_params, normalize(obs, ts.normalizer))
+    with jax.named_scope(profiling.POLICY):
+      action = nets.actor.apply(ts.actor_params, normalize(obs, ts.normalizer))
     noise, eps = exploration_noise(config, ts.noise, base.device_rng(k_noise))
     action = jnp.clip(action + eps, -1.0, 1.0)
     random_action = jax.random.uniform(base.device_rng(k_random), action.shape, minval=-1.0,

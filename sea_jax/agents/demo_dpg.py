@@ -76,6 +76,7 @@ from sea_jax.agents import ddpg
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
+from sea_jax.agents import profiling
 from sea_jax.agents import replay
 from sea_jax.control import dmp
 from sea_jax.envs import demonstration
@@ -560,7 +561,8 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
     obs = ts.env_state.obs
     noise = config.noise_std * jax.random.normal(base.device_rng(k_noise),
                                                  (local_envs, action_size))
-    action = jnp.clip(mu(ts.actor, obs) + noise, -1.0, 1.0)
+    with jax.named_scope(profiling.POLICY):
+      action = jnp.clip(mu(ts.actor, obs) + noise, -1.0, 1.0)
     out = ddpg.step_envs(train_env, episode_length, config.action_repeat, ts.env_state,
                          ts.episode_steps, action, base.device_rng(k_reset))
     sums = {k: ts.episode_metrics[k] + (out.transition.reward if k == "reward" else out.metrics[k])

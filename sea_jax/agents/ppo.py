@@ -78,6 +78,7 @@ from sea_jax.agents import base
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
+from sea_jax.agents import profiling
 
 Params = Any
 AXIS = parallel.AXIS
@@ -388,8 +389,8 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
   local_envs = layout.local(config.num_envs)
   episode_length = layout.episode_length
 
-  train_env = wrappers.wrap_for_training(env, episode_length=episode_length,
-                                         action_repeat=config.action_repeat)
+  train_env = wrappers.ScopedEnv(wrappers.wrap_for_training(
+      env, episode_length=episode_length, action_repeat=config.action_repeat), profiling.ENV)
   nets = make_networks(config, env.observation_size, env.action_size)
   inference_fn = ppo_networks.make_inference_fn(nets)
   optimizer = make_optimizer(config)
@@ -447,7 +448,8 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
   # ---------------------------------------------------------------- one training iteration
   def iteration(ts: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
     rng, k_unroll, k_sgd = jax.random.split(ts.rng, 3)
-    policy = inference_fn((ts.normalizer, ts.params.policy), deterministic=False)
+    policy = profiling.scoped(profiling.POLICY, inference_fn(
+        (ts.normalizer, ts.params.policy), deterministic=False))
     env_state, data = acting.generate_unroll(
         train_env, ts.env_state, policy, base.device_rng(k_unroll), config.unroll_length,
         extra_fields=("truncation", "episode_metrics", "episode_done"))
@@ -462,9 +464,10 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     # schedule, where the rollout's action distributions must stay those of the old statistics.
     normalizer = ts.normalizer if adaptive_kl else update_normalizer(ts.normalizer)
     keys = jax.random.split(base.device_rng(k_sgd), config.num_updates_per_batch)
-    (opt_state, params), loss_metrics = jax.lax.scan(
-        functools.partial(sgd_pass, data=data, normalizer=normalizer, beta=ts.kl_beta),
-        (ts.opt_state, ts.params), keys)
+    with jax.named_scope(profiling.UPDATE):
+      (opt_state, params), loss_metrics = jax.lax.scan(
+          functools.partial(sgd_pass, data=data, normalizer=normalizer, beta=ts.kl_beta),
+          (ts.opt_state, ts.params), keys)
     if adaptive_kl:
       normalizer = update_normalizer(normalizer)
 

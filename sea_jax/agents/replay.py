@@ -18,10 +18,13 @@ zeros of a buffer that has not filled yet.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
+
+from sea_jax.agents import profiling
 
 PyTree = Any
 
@@ -94,6 +97,7 @@ def make_ring_buffer(capacity: int) -> RingBuffer:
         lambda x: jnp.zeros((capacity,) + jnp.shape(x), jnp.result_type(x)), example)
     return ReplayState(data=data, position=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
 
+  @functools.partial(profiling.scoped, profiling.REPLAY)
   def insert(state: ReplayState, batch: PyTree) -> ReplayState:
     num = jax.tree.leaves(batch)[0].shape[0]
     if num > capacity:
@@ -108,6 +112,7 @@ def make_ring_buffer(capacity: int) -> RingBuffer:
         position=(state.position + num) % capacity,
         size=jnp.minimum(state.size + num, capacity))
 
+  @functools.partial(profiling.scoped, profiling.REPLAY)
   def sample(state: ReplayState, rng: jax.Array, batch_size: int) -> PyTree:
     # Uniform over [0, size); an empty buffer yields slot 0 (zeros): callers wait for data.
     idx = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(state.size, 1))

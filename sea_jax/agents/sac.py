@@ -62,6 +62,7 @@ from sea_jax.agents import base
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
+from sea_jax.agents import profiling
 from sea_jax.agents import replay
 
 Params = Any
@@ -252,8 +253,9 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
   num_devices = layout.num_devices
   local_envs = layout.local(config.num_envs)
   local_batch = layout.local(config.batch_size)
-  train_env = wrappers.wrap_for_training(env, episode_length=layout.episode_length,
-                                         action_repeat=config.action_repeat)
+  train_env = wrappers.ScopedEnv(wrappers.wrap_for_training(
+      env, episode_length=layout.episode_length, action_repeat=config.action_repeat),
+      profiling.ENV)
   obs_size, action_size = env.observation_size, env.action_size
   nets = make_networks(config, obs_size, action_size)
   inference_fn = sac_networks.make_inference_fn(nets)
@@ -321,7 +323,8 @@ def make_trainer(config: SACConfig, env: Env, eval_env: Optional[Env] = None) ->
   # ---------------------------------------------------------------- one env step
   def train_step(ts: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
     rng, k_act, k_learn = jax.random.split(ts.rng, 3)
-    policy = inference_fn((ts.normalizer, ts.policy_params), deterministic=False)
+    policy = profiling.scoped(profiling.POLICY, inference_fn(
+        (ts.normalizer, ts.policy_params), deterministic=False))
     env_state, transition = acting.actor_step(
         train_env, ts.env_state, policy, base.device_rng(k_act),
         extra_fields=("truncation", "episode_metrics", "episode_done"))

@@ -113,6 +113,10 @@ class TrainOptions:
   --resume (e.g. in a time-limited job); exits with code 0 (Ctrl-C: 130)."""
   tensorboard: bool = False
   """Also write TensorBoard event files into the run directory (`tensorboard --logdir runs`)."""
+  profile: bool = False
+  """After training (or --max-chunks), time one more chunk piece by piece with the JAX
+  profiler (env stepping, policy, gradient updates, replay, host transfers, evaluation, compile):
+  prints the table and writes RUN_DIR/profile.json; the run's state is not advanced."""
 
   def __post_init__(self):
     _check_ints(self, (("checkpoint_every", 1), ("eval_episodes", 1), ("max_chunks", 1),
@@ -542,7 +546,7 @@ def cmd_train(argv: Sequence[str], context: _Context) -> int:
   train = session.TrainSession(
       spec, argv, resume_dir=None if resume is None else pathlib.Path(resume),
       runs_dir=args.runs_dir, name=args.name, max_chunks=args.max_chunks,
-      checkpoint=args.checkpoint, fallback=args.fallback)
+      checkpoint=args.checkpoint, fallback=args.fallback, profile=args.profile)
   try:
     return train.run()
   finally:

@@ -43,6 +43,8 @@ PROG = "sea-jax"
 EXIT_OK = 0
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+PROFILE_FILE = "profile.json"
+"""`sea-jax train --profile`'s output in the run directory (`agents.profiling.breakdown`)."""
 """Exit code of a session stopped by Ctrl-C (128 + SIGINT, the shell's convention); a session
 stopped by `max_chunks` did what it was asked and exits with 0."""
 RUN_OPTIONS = {"checkpoint_every": None, "keep_checkpoints": 2, "eval_episodes": None,
@@ -337,13 +339,15 @@ class TrainSession:
     max_chunks: stop after this many chunks (with a checkpoint).
     checkpoint: resume from this checkpoint instead of the latest.
     fallback: resume from the newest intact checkpoint where the latest is damaged.
+    profile: after training, time one more chunk piece by piece (`agents.profiling`), print
+      the table and write `RUN_DIR/profile.json` (the run's state is not advanced).
     console: a `rich.console.Console` (default: a new one on stdout).
   """
 
   def __init__(self, spec: RunSpec, command: Sequence[str], resume_dir: Optional[pathlib.Path],
                runs_dir: os.PathLike | str = "runs", name: Optional[str] = None,
                max_chunks: Optional[int] = None, checkpoint: Optional[int] = None,
-               fallback: bool = False, console: Any = None):
+               fallback: bool = False, console: Any = None, profile: bool = False):
     from rich.console import Console
     self.spec = spec
     self.command = list(command)
@@ -353,6 +357,7 @@ class TrainSession:
     self.max_chunks = max_chunks
     self.checkpoint = checkpoint
     self.fallback = fallback
+    self.profile = profile
     self.console = console or Console(highlight=False, soft_wrap=True)
     self.aborted = False
     """True after a second Ctrl-C: computations may still run; the process should exit."""
@@ -497,7 +502,7 @@ class TrainSession:
       writer = self._tensorboard(run_dir, steps)
       with Interrupt(lambda text: self.console.print(f"[yellow]{text}[/yellow]")) as interrupt:
         reporter.start()
-        loop.run_chunks(setup.trainer, progress_fn=None, start=t_start,
+        state, last = loop.run_chunks(setup.trainer, progress_fn=None, start=t_start,
                                       hooks=hooks, state=state, first_chunk=chunk,
                                       evaluate_fn=evaluate_fn, eval_at_start=False)
     except KeyboardInterrupt:  # a second Ctrl-C: no checkpoint of the running chunk
@@ -545,14 +550,36 @@ class TrainSession:
     if status["value"] == "paused":
       self.console.print(f"stopped after {max_chunks} chunks (--max-chunks): checkpoint {where}; "
                          f"continue with: {PROG} train --resume {run_dir}")
+      if self.profile:
+        self._profile(setup, state, evaluate_fn, last, run_dir)
       return EXIT_OK
     solved = last_success is not None and last_success >= evaluation.SOLVE_RATE
     result = (f"success {100 * last_success:.1f}%" + (" (solved)" if solved else "")
               if last_success is not None else "not evaluated")
     self.console.print(f"done: {steps:,} env steps in {_duration(elapsed)}, {result}; "
                        f"checkpoint {where}")
+    if self.profile:
+      self._profile(setup, state, evaluate_fn, last, run_dir)
     self.console.print(f"next: {PROG} eval {run_dir}   |   {PROG} render {run_dir}")
     return EXIT_OK
+
+  def _profile(self, setup: Setup, state: Any, evaluate_fn: Any, last: dict[str, float],
+               run_dir: pathlib.Path) -> None:
+    """`--profile`: the final state's chunk, piece by piece (`profiling.breakdown`)."""
+    from sea_jax.agents import profiling
+    self.console.print("profiling one more chunk (compiled again, without donation) ...")
+    result = profiling.breakdown(setup.trainer, state, evaluate_fn)
+    if "compile/chunk_s" in last:  # this session's own compile, not the profile's
+      result["compile_chunk_s"] = last["compile/chunk_s"]
+    label = f"{self.spec.algo} {self.spec.task}"
+    self.console.print(profiling.format_breakdown([(label, result)]), markup=False)
+    try:
+      runs.write_json(run_dir / PROFILE_FILE, {"run": label, **result})
+    except (OSError, runs.WriteError) as e:
+      reason = e.reason if isinstance(e, runs.WriteError) else runs.os_reason(e)
+      raise runs.RunError(f"run {run_dir}: cannot write {PROFILE_FILE}: {reason}; the run's "
+                          "checkpoints and metrics are intact") from None
+    self.console.print(f"time per piece written to {run_dir / PROFILE_FILE}")
 
   def _tensorboard(self, run_dir: pathlib.Path, steps: int):
     if not self.spec.options.get("tensorboard"):

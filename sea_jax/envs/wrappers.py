@@ -56,6 +56,23 @@ class FreshAutoResetWrapper(Wrapper):
         obs=jax.tree.map(where_done, fresh.obs, state.obs), info=info)
 
 
+class ScopedEnv(Wrapper):
+  """The wrapped env's `reset` and `step` lowered inside `jax.named_scope(name)`: their HLO
+  instructions carry the name (profiles attribute their time to it); nothing else changes."""
+
+  def __init__(self, env: Env, name: str):
+    super().__init__(env)
+    self.scope_name = name
+
+  def reset(self, rng: jax.Array) -> State:
+    with jax.named_scope(self.scope_name):
+      return self.env.reset(rng)
+
+  def step(self, state: State, action: jax.Array) -> State:
+    with jax.named_scope(self.scope_name):
+      return self.env.step(state, action)
+
+
 def wrap_for_training(
     env: Env,
     episode_length: int = 1000,

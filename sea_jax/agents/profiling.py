@@ -1,0 +1,219 @@
+"""Where a training chunk's time goes: the agents' named scopes, measured with the JAX profiler.
+
+Every agent marks the pieces of its chunk with `jax.named_scope` (`ENV`: stepping the envs, resets
+and wrappers included; `POLICY`: the actor's forward pass that chooses the actions; `UPDATE`: the
+gradient updates, with their critic and actor forward/backward passes, optimizers and target
+networks; `REPLAY`: inserting into and sampling from a replay buffer). A scope changes no
+computation: it only names the HLO instructions it lowers to (their `op_name` metadata).
+
+`chunk_breakdown` runs one compiled chunk under `jax.profiler.trace`, reads the trace
+(`jax.profiler.ProfileData`: on XLA:CPU one event per executed instruction of the compiled program,
+loop bodies once per iteration), gives each event the innermost of these scopes in its
+instruction's `op_name` (or `OTHER`: the agents' bookkeeping, metrics, random keys) and sums the
+durations. `breakdown` adds what lies outside the chunk: its compilation, the host transfers
+between chunks, and the evaluation's compilation and run. `benchmarks/breakdown.py`,
+`benchmarks/time_to_solve.py --profile` and `sea-jax train --profile` report it.
+
+Public API:
+  `ENV`, `POLICY`, `UPDATE`, `REPLAY`, `OTHER`, `SCOPES`: the scope names.
+  `scoped(name, fn)`: `fn` with its body in the scope `name`.
+  `op_scopes(hlo_text) -> {instruction: (opcode, scope)}`; `scope_of(op_name) -> scope`;
+  `marked_scopes(fn, *args)`: the scopes a function's lowering uses.
+  `chunk_breakdown(compiled_chunk, state) -> dict`; `breakdown(trainer, state, evaluate_fn)`.
+  `format_breakdown(rows) -> str`: a table of several breakdowns; `bottleneck(result)`.
+"""
+
+from __future__ import annotations
+
+import functools
+import glob
+import os
+import re
+import tempfile
+import time
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+import jax
+
+from sea_jax.agents import parallel
+
+ENV, POLICY, UPDATE, REPLAY, OTHER = "env", "policy", "update", "replay", "other"
+SCOPES = (ENV, POLICY, UPDATE, REPLAY)
+"""The named scopes of a chunk's pieces (see the module doc); everything else is `OTHER`."""
+
+# Instructions whose events enclose the events of the computations they run (counted there).
+_CONTAINERS = frozenset({"while", "conditional", "call", "async-start", "async-done"})
+_INSTRUCTION = re.compile(
+    r"^\s*(?:ROOT\s+)?%?(?P<name>[^\s=]+)\s*=\s*.*?\s(?P<op>[a-z][a-z0-9\-]*)\(")
+_OP_NAME = re.compile(r'op_name="(?P<op_name>[^"]*)"')
+_CALLS = re.compile(r"calls=%?(?P<name>[^\s,{}]+)")
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?(?P<name>[^\s(]+)")
+
+
+def scoped(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+  """`fn` whose body lowers inside `jax.named_scope(name)` (its computation unchanged)."""
+  @functools.wraps(fn)
+  def wrapped(*args, **kwargs):
+    with jax.named_scope(name):
+      return fn(*args, **kwargs)
+  return wrapped
+
+
+def scope_of(op_name: str) -> str:
+  """The innermost of `SCOPES` among the components of an instruction's `op_name`
+  (`jit(chunk)/while/body/update/...`), else `OTHER`."""
+  for part in reversed(op_name.split("/")):
+    if part in SCOPES:
+      return part
+  return OTHER
+
+
+def marked_scopes(fn: Callable[..., Any], *args: Any) -> set[str]:
+  """The `SCOPES` that `jax.jit(fn)` lowers (not compiles) instructions into, for `args`."""
+  text = jax.jit(fn).lower(*args).as_text(debug_info=True)
+  names = set(re.findall(r'loc\("([^"]*)"', text))
+  return {part for name in names for part in name.split("/") if part in SCOPES}
+
+
+def op_scopes(hlo_text: str) -> dict[str, tuple[str, str]]:
+  """`{instruction name: (opcode, scope)}` for every instruction of a compiled program's HLO
+  text (`compiled.as_text()`): the scope of its `op_name` metadata (`scope_of`); for a fusion,
+  the scope most of its fused instructions have (the fusion's own metadata is its root's)."""
+  out, calls, members = {}, {}, {}
+  computation = None
+  for line in hlo_text.splitlines():
+    if line and not line[0].isspace() and line.rstrip().endswith("{"):
+      computation = _COMPUTATION.match(line)["name"]
+      continue
+    m = _INSTRUCTION.match(line)
+    if not m:
+      continue
+    meta, called = _OP_NAME.search(line), _CALLS.search(line)
+    scope = scope_of(meta["op_name"] if meta else "")
+    out[m["name"]] = (m["op"], scope)
+    members.setdefault(computation, []).append(scope)
+    if m["op"] == "fusion" and called:
+      calls[m["name"]] = called["name"]
+  for name, computation in calls.items():
+    inner = [s for s in members.get(computation, []) if s != OTHER]
+    if inner:
+      out[name] = ("fusion", max(SCOPES, key=inner.count))
+  return out
+
+
+def _trace_events(trace_dir: str):
+  """`(name, duration_s)` of the XLA events in the newest trace under `trace_dir`."""
+  files = sorted(glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True),
+                 key=os.path.getmtime)
+  if not files:
+    raise RuntimeError(f"the JAX profiler wrote no trace under {trace_dir}")
+  data = jax.profiler.ProfileData.from_file(files[-1])
+  for plane in data.planes:
+    if not plane.name.startswith("/host:CPU") and not plane.name.startswith("/device:"):
+      continue
+    for line in plane.lines:
+      if line.name == "python":
+        continue
+      for event in line.events:
+        yield event.name, event.duration_ns * 1e-9
+
+
+def chunk_breakdown(compiled: Any, state: Any) -> dict[str, Any]:
+  """Runs the compiled `chunk` once more on `state` (its result discarded) and once under the
+  JAX profiler, and attributes the executed instructions' time to the named scopes.
+
+  Args:
+    compiled: `jax.jit(trainer.chunk).lower(state).compile()` (not donating `state`).
+    state: a `TrainState` of the trainer.
+
+  Returns:
+    `chunk_s`: wall time of one chunk (untraced); `ops_s`: the events' summed duration (may
+    exceed `chunk_s` where instructions run in parallel); `scopes`: `{scope: fraction of
+    ops_s}` over `SCOPES` and `OTHER`; `events`: the number of events counted.
+  """
+  jax.block_until_ready(compiled(state))  # first run effects (allocations) outside the timing
+  t0 = time.perf_counter()
+  jax.block_until_ready(compiled(state))
+  chunk_s = time.perf_counter() - t0
+  instructions = op_scopes(compiled.as_text())
+  totals = {s: 0.0 for s in SCOPES + (OTHER,)}
+  count = 0
+  with tempfile.TemporaryDirectory(prefix="sea_jax_profile_") as trace_dir:
+    with jax.profiler.trace(trace_dir):
+      jax.block_until_ready(compiled(state))
+    for name, seconds in _trace_events(trace_dir):
+      op, scope = instructions.get(name, (None, None))
+      if op is None or op in _CONTAINERS:
+        continue
+      totals[scope] += seconds
+      count += 1
+  ops_s = sum(totals.values())
+  if not count or ops_s <= 0:
+    raise RuntimeError("the profiler's trace holds no event of the chunk's instructions")
+  return {"chunk_s": chunk_s, "ops_s": ops_s, "events": count,
+          "scopes": {k: v / ops_s for k, v in totals.items()}}
+
+
+def breakdown(trainer: Any, state: Any,
+              evaluate_fn: Optional[Callable[[Any], Mapping[str, jax.Array]]] = None
+              ) -> dict[str, Any]:
+  """A trainer's time per chunk, piece by piece, from `state` (left unchanged).
+
+  Args:
+    trainer: any agent's `loop.Trainer`.
+    state: its `TrainState` (e.g. after a few chunks, so that learning has started).
+    evaluate_fn: `evaluate_fn(params) -> metrics` (e.g. `loop.task_spec_evaluation`); default
+      `trainer.evaluate_params`.
+
+  Returns:
+    `chunk_breakdown`'s figures and `compile_chunk_s`, `host_s` (the transfers between chunks:
+    metrics, env steps and the policy's parameters to the host), `compile_eval_s`, `eval_s`
+    (one evaluation), `env_steps_per_chunk`, and `seconds`: `{piece: s}` for one chunk and one
+    evaluation: the scopes' fractions of `chunk_s`, `host`, `evaluation`.
+  """
+  t0 = time.perf_counter()
+  compiled = jax.jit(trainer.chunk).lower(state).compile()
+  compile_chunk_s = time.perf_counter() - t0
+  out = chunk_breakdown(compiled, state)
+  new_state, metrics = jax.block_until_ready(compiled(state))
+  t0 = time.perf_counter()
+  parallel.to_host(metrics)
+  trainer.env_steps(new_state)
+  params = trainer.policy_params(new_state)
+  host_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  evaluate = jax.jit(evaluate_fn or trainer.evaluate_params).lower(params).compile()
+  compile_eval_s = time.perf_counter() - t0
+  jax.block_until_ready(evaluate(params))
+  t0 = time.perf_counter()
+  jax.block_until_ready(evaluate(params))
+  eval_s = time.perf_counter() - t0
+  seconds = {k: f * out["chunk_s"] for k, f in out["scopes"].items()}
+  seconds.update(host=host_s, evaluation=eval_s)
+  return {**out, "compile_chunk_s": compile_chunk_s, "host_s": host_s,
+          "compile_eval_s": compile_eval_s, "eval_s": eval_s,
+          "env_steps_per_chunk": int(trainer.config.env_steps_per_chunk), "seconds": seconds}
+
+
+PIECES = SCOPES + (OTHER, "host")
+
+
+def bottleneck(result: Mapping[str, Any]) -> str:
+  """The piece of a chunk that takes the most time (`breakdown`'s `seconds`, evaluation
+  aside)."""
+  return max(PIECES, key=lambda k: result["seconds"][k])
+
+
+def format_breakdown(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
+  """A table of `(label, breakdown)` rows: compiles, a chunk's wall time and env steps/s, each
+  piece's share of the chunk, one evaluation, and the bottleneck."""
+  head = (f"{'run':<24} {'compile s':>9} {'chunk s':>8} {'env st/s':>10} "
+          + " ".join(f"{k:>7}" for k in PIECES) + f" {'eval s':>7} {'ev cmp s':>8}  bottleneck")
+  lines = [head, "-" * len(head)]
+  for label, r in rows:
+    total = r["chunk_s"] + r["host_s"]
+    shares = " ".join(f"{100 * r['seconds'][k] / total:>6.1f}%" for k in PIECES)
+    lines.append(f"{label:<24} {r['compile_chunk_s']:>9.1f} {r['chunk_s']:>8.3f} "
+                 f"{r['env_steps_per_chunk'] / r['chunk_s']:>10,.0f} {shares} "
+                 f"{r['eval_s']:>7.2f} {r['compile_eval_s']:>8.1f}  {bottleneck(r)}")
+  return "\n".join(lines)
