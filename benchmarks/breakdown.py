@@ -9,7 +9,7 @@ TASK_SPEC evaluation (256 episodes), and the compile times of the chunk and of t
 (XLA's persistent cache off: real compiles). Prints a table (each piece's share of a chunk,
 the bottleneck) and writes JSON.
 
-    python benchmarks/breakdown.py                                 # PPO, SAC, DDPG, TD3 x seed, reach
+    python benchmarks/breakdown.py                         # PPO, SAC, DDPG, TD3 x seed, reach
     python benchmarks/breakdown.py --agents ppo,demo_dpg --tasks reach-payload
     python benchmarks/breakdown.py --quick --out /tmp/b.json       # tiny sizes (a smoke test)
 """

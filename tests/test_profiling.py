@@ -1,4 +1,4 @@
-"""Where a chunk's time goes (`sea_jax.agents.profiling`): scopes, the trace, every agent's marks."""
+"""Where a chunk's time goes (`sea_jax.agents.profiling`): scopes, trace, every agent's marks."""
 
 import jax
 import jax.numpy as jnp
