@@ -163,3 +163,33 @@ def test_profile_asks_each_run_for_its_breakdown_and_prints_the_table(tts, tmp_p
   table = capsys.readouterr().out.split("Time per chunk by piece")[1]
   (line,) = [l for l in table.splitlines() if l.startswith("ddpg seed 0")]
   assert line.endswith("env")  # the bottleneck: 0.7 s of the chunk's 1.1 s
+
+
+def test_xla_flags_runs_each_flag_set_in_its_own_process_and_reports_failures(tmp_path,
+                                                                             monkeypatch,
+                                                                             capsys):
+  import json
+  import subprocess
+  spec = importlib.util.spec_from_file_location("xla_flags", _PATH.parent / "xla_flags.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  seen = []
+
+  def run(cmd, env, capture_output, text):
+    seen.append(env["XLA_FLAGS"])
+    if "bogus" in env["XLA_FLAGS"]:
+      return subprocess.CompletedProcess(cmd, 1, "", "F0000 Unknown flag: --bogus")
+    row = {"agent": "ppo", "task": "reach", "compile_s": 8.0, "chunk_s": 1.5,
+           "chunk_times_s": [1.6, 1.5], "env_steps_per_s": 2e5, "env_steps_per_chunk": 300000}
+    return subprocess.CompletedProcess(cmd, 0, "log line\n" + json.dumps(row) + "\n", "")
+
+  monkeypatch.setattr(module.subprocess, "run", run)
+  out = tmp_path / "flags.json"
+  assert module.main(["--agents", "ppo", "--flags", "", "--flags=--bogus=1",
+                      "--out", str(out)]) == 0
+  assert seen == ["", "--bogus=1"]
+  rows = json.loads(out.read_text())["rows"]
+  assert rows[0]["flags"] == "" and rows[0]["compile_s"] == 8.0
+  assert rows[1]["error"] == ["F0000 Unknown flag: --bogus"]
+  table = capsys.readouterr().out
+  assert "(defaults)" in table and "failed" in table
