@@ -81,6 +81,55 @@ class Evaluation:
   episode: int
 
 
+@dataclasses.dataclass
+class _Controller:
+  """A controller of `sea-jax eval` / `render`: its env and policy as functions of `params`
+  (the learned policy's parameters, passed to the compiled programs as arguments; None for a
+  controller with nothing learned)."""
+
+  label: str
+  env: Callable[[Any], Any]
+  policy: Callable[[Any], Any]
+  params: Any = None
+
+  def evaluate(self, episodes: int):
+    """TASK_SPEC's evaluation on `episodes` episodes (`evaluation.evaluate`), compiled."""
+    import jax
+    from sea_jax.envs import evaluation
+    return jax.jit(lambda p: evaluation.evaluate(self.env(p), self.policy(p),
+                                                 num_episodes=episodes))(self.params)
+
+  def record(self, episode: int) -> dict[str, np.ndarray]:
+    """One evaluation episode (`evaluation.record_episode`), as numpy arrays."""
+    import jax
+    from sea_jax.envs import evaluation
+    record = jax.jit(lambda p: evaluation.record_episode(self.env(p), self.policy(p),
+                                                         episode=episode))(self.params)
+    return {k: np.asarray(v) for k, v in record.items()}
+
+
+def _learned(loaded: LoadedPolicy, label: str) -> _Controller:
+  return _Controller(label, loaded.setup.policy_env, loaded.setup.policy_fn, loaded.params)
+
+
+def _classical(spec: session.RunSpec) -> _Controller:
+  """Tomei's PD with gravity compensation on the run's task."""
+  from sea_jax.envs import baselines
+  from sea_jax.envs import evaluation
+  env = session.classical_env(spec.env)
+  fn = evaluation.state_policy(baselines.make_classical_policy(env))
+  return _Controller("classical (PD + gravity compensation)", lambda p: env, lambda p: fn)
+
+
+def _nominal(setup: session.Setup) -> Optional[_Controller]:
+  """The learner's nominal controller alone (`Trainer.nominal`), None for one from scratch."""
+  nominal = setup.nominal()
+  if nominal is None:
+    return None
+  label, env, fn = nominal
+  return _Controller(label, lambda p: env, lambda p: fn)
+
+
 def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
                  episodes: int = 256, episode: int = 0, fallback: bool = False,
                  notify: Callable[[str], None] = print) -> Evaluation:
@@ -92,42 +141,29 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
   Raises:
     RunError, ConfigError: see `load_policy`.
   """
-  import jax
-  from sea_jax.envs import baselines
   from sea_jax.envs import evaluation
 
   loaded = load_policy(run_dir, checkpoint, fallback, notify)
-  setup, spec = loaded.setup, loaded.spec
-  classical_env = session.classical_env(spec.env)
-  classical_fn = evaluation.state_policy(baselines.make_classical_policy(classical_env))
-  learned = jax.jit(lambda p: evaluation.evaluate(
-      setup.policy_env(p), setup.policy_fn(p), num_episodes=episodes))(loaded.params)
-  classical = jax.jit(lambda: evaluation.evaluate(
-      classical_env, classical_fn, num_episodes=episodes))()
-  rec_learned = jax.jit(lambda p: evaluation.record_episode(
-      setup.policy_env(p), setup.policy_fn(p), episode=episode))(loaded.params)
-  rec_classical = jax.jit(lambda: evaluation.record_episode(
-      classical_env, classical_fn, episode=episode))()
+  spec = loaded.spec
+  columns = {"learned": _learned(loaded, f"learned ({spec.algo})"),
+             "classical": _classical(spec)}
+  nominal = _nominal(loaded.setup)
+  if nominal is not None:  # the learner's own starting point, e.g. the DMP replayed alone
+    columns["nominal"] = nominal
   summary = {
       "run": str(run_dir), "algo": spec.algo, "task": spec.task,
       "checkpoint": loaded.meta["chunk"], "env_steps": loaded.meta["env_steps"],
       "episodes": episodes, "eval_seed": evaluation.EVAL_SEED,
       "solve_rate": evaluation.SOLVE_RATE,
-      "learned": learned.summary(), "classical": classical.summary(),
   }
+  records = {}
+  for key, controller in columns.items():
+    summary[key] = controller.evaluate(episodes).summary()
+    records[controller.label] = controller.record(episode)
   summary["learned"]["solved"] = bool(summary["learned"]["success_rate"] >= evaluation.SOLVE_RATE
                                       and episodes >= evaluation.EVAL_EPISODES)
-  to_np = lambda r: {k: np.asarray(v) for k, v in r.items()}
-  records = {f"learned ({spec.algo})": to_np(rec_learned),
-             "classical (PD + gravity compensation)": to_np(rec_classical)}
-  nominal = setup.nominal()
-  if nominal is not None:  # the learner's own starting point, e.g. the DMP replayed alone
-    label, nominal_env, nominal_fn = nominal
-    result = jax.jit(lambda: evaluation.evaluate(nominal_env, nominal_fn,
-                                                 num_episodes=episodes))()
-    summary["nominal"] = {"label": label, **result.summary()}
-    records[label] = to_np(jax.jit(lambda: evaluation.record_episode(
-        nominal_env, nominal_fn, episode=episode))())
+  if nominal is not None:
+    summary["nominal"] = {"label": nominal.label, **summary["nominal"]}
   return Evaluation(run_dir=pathlib.Path(run_dir), summary=summary, records=records,
                     episode=episode)
 
@@ -193,34 +229,22 @@ def record_run(run_dir: os.PathLike | str, policy: str = "learned",
     RunError, ConfigError: see `load_policy`; also for `"nominal"` where the run's learner has
       none (a learner from scratch).
   """
-  import jax
-  from sea_jax.envs import baselines
-  from sea_jax.envs import evaluation
-
   if policy == "learned":
     loaded = load_policy(run_dir, checkpoint, fallback, notify)
-    setup = loaded.setup
-    env = setup.policy_env(loaded.params)
-    record = jax.jit(lambda p: evaluation.record_episode(setup.policy_env(p), setup.policy_fn(p),
-                                                         episode=episode))(loaded.params)
-    label, task = f"checkpoint {loaded.meta['chunk']}", loaded.spec.task
-  elif policy == "nominal":
-    spec = session.load_spec(runs.check_run_dir(run_dir))
-    nominal = session.make_setup(spec).nominal()
-    if nominal is None:
-      raise runs.RunError(f"run {run_dir}: --policy nominal: {spec.algo} learns from scratch, "
-                          "with no nominal controller (choose learned or classical)")
-    label, env, fn = nominal
-    record = jax.jit(lambda: evaluation.record_episode(env, fn, episode=episode))()
-    task = spec.task
+    controller = _learned(loaded, f"checkpoint {loaded.meta['chunk']}")
+    spec, env = loaded.spec, loaded.setup.policy_env(loaded.params)
   else:
     spec = session.load_spec(runs.check_run_dir(run_dir))
-    env = session.classical_env(spec.env)
-    fn = evaluation.state_policy(baselines.make_classical_policy(env))
-    record = jax.jit(lambda: evaluation.record_episode(env, fn, episode=episode))()
-    label, task = "classical controller", spec.task
-  return Recording(env=env, record={k: np.asarray(v) for k, v in record.items()}, label=label,
-                   task=task, episode=episode)
+    if policy == "nominal":
+      controller = _nominal(session.make_setup(spec))
+      if controller is None:
+        raise runs.RunError(f"run {run_dir}: --policy nominal: {spec.algo} learns from scratch, "
+                            "with no nominal controller (choose learned or classical)")
+    else:
+      controller = dataclasses.replace(_classical(spec), label="classical controller")
+    env = controller.env(None)
+  return Recording(env=env, record=controller.record(episode), label=controller.label,
+                   task=spec.task, episode=episode)
 
 
 def render_run(recording: Recording, out: os.PathLike | str, width: int = 480, height: int = 360,
