@@ -47,16 +47,16 @@ RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 SOLVE_RATE = 0.9  # TASK_SPEC
 
 
-def make_venv(agent: str, task: str, adapter: str):
-  """The SB3 vector env of a run: SB3's defaults (PPO: 8 envs and VecNormalize, TD3: one env),
-  over the batched adapter or a DummyVecEnv of Gymnasium envs."""
+def make_venv(agent: str, task: str, adapter: str, num_envs: Optional[int] = None):
+  """The SB3 vector env of a run: SB3's defaults (PPO: 8 envs and VecNormalize, TD3: one env;
+  `num_envs` replaces the count), over the batched adapter or a DummyVecEnv of Gymnasium envs."""
   import gymnasium
   from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
 
   import sea_jax.envs.gym  # noqa: F401  (registers the ids)
   from sea_jax.envs import sb3
 
-  num_envs = 8 if agent == "sb3_ppo" else 1
+  num_envs = num_envs or (8 if agent == "sb3_ppo" else 1)
   mode = ACTION_MODES[task]
   if adapter == "batched":
     venv = sb3.SeaVecEnv(num_envs, task=task, action_mode=mode)
@@ -66,10 +66,10 @@ def make_venv(agent: str, task: str, adapter: str):
   return VecNormalize(venv) if agent == "sb3_ppo" else venv
 
 
-def make_model(agent: str, venv, seed: int):
+def make_model(agent: str, venv, seed: int, **kwargs):
   from stable_baselines3 import PPO, TD3
   cls = PPO if agent == "sb3_ppo" else TD3
-  return cls("MlpPolicy", venv, seed=seed, device="cpu", verbose=0)
+  return cls("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **kwargs)
 
 
 def make_evaluator(task: str, model, venv):
@@ -180,12 +180,18 @@ def run_one(agent: str, task: str, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def speed(args: argparse.Namespace) -> list[dict[str, Any]]:
-  """Raw env steps/s of each adapter (8 envs, zero actions) and SB3 PPO's training env steps/s."""
+  """Raw env steps/s of each adapter (zero actions) and SB3 PPO's training env steps/s: SB3's
+  defaults (8 envs) over both adapters, and the batched adapter with more envs (`--speed-envs`,
+  PPO's rollout kept at 16384 steps: `n_steps = 16384 / envs`). Training is timed over 4
+  rollouts and updates after a first one, counted by SB3's own `num_timesteps`."""
   import numpy as np
+  import torch
 
+  torch.set_num_threads(1)  # torch and XLA would otherwise each start a thread per core
   rows = []
-  for adapter in ("dummy", "batched"):
-    venv = make_venv("sb3_ppo", "reach", adapter)
+  cases = [("dummy", 8), ("batched", 8)] + [("batched", n) for n in args.speed_envs if n != 8]
+  for adapter, num_envs in cases:
+    venv = make_venv("sb3_ppo", "reach", adapter, num_envs)
     venv.reset()
     zeros = np.zeros((venv.num_envs, 3), np.float32)
     for _ in range(20):
@@ -195,13 +201,13 @@ def speed(args: argparse.Namespace) -> list[dict[str, Any]]:
       venv.step(zeros)
       n += venv.num_envs
     raw = n / (time.perf_counter() - t0)
-    model = make_model("sb3_ppo", venv, args.seed)
-    model.learn(total_timesteps=2048)  # warm-up: the first rollout and update
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=4 * 2048, reset_num_timesteps=False)
-    train = 4 * 2048 / (time.perf_counter() - t0)
-    rows.append({"adapter": adapter, "env_steps_per_s": raw, "ppo_train_env_steps_per_s": train,
-                 "load": _load()})
+    model = make_model("sb3_ppo", venv, args.seed, n_steps=16384 // num_envs)
+    model.learn(total_timesteps=1)  # warm-up: the first rollout and update
+    before, t0 = model.num_timesteps, time.perf_counter()
+    model.learn(total_timesteps=4 * 16384, reset_num_timesteps=False)
+    train = (model.num_timesteps - before) / (time.perf_counter() - t0)
+    rows.append({"adapter": adapter, "num_envs": num_envs, "env_steps_per_s": raw,
+                 "ppo_train_env_steps_per_s": train, "load": _load()})
   return rows
 
 
@@ -216,12 +222,21 @@ def main(argv: Optional[list[str]] = None) -> int:
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--speed", action="store_true", help="measure the adapters' speed only")
   parser.add_argument("--speed-seconds", type=float, default=5.0)
+  parser.add_argument("--speed-envs", default="8,64,256",
+                      help="--speed: envs of the batched adapter (comma-separated)")
   parser.add_argument("--out", default=str(RESULTS / "sb3_compare.json"))
   parser.add_argument("--project", default=str(RESULTS / "time_to_solve.json"),
                       help="the project's time-to-solve results, for the same table")
   parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   parser.add_argument("--record", help=argparse.SUPPRESS)
   args = parser.parse_args(argv)
+  try:
+    args.speed_envs = [int(x) for x in args.speed_envs.split(",") if x.strip()]
+    if not args.speed_envs or min(args.speed_envs) < 1 or any(16384 % n for n in args.speed_envs):
+      raise ValueError
+  except ValueError:
+    parser.error(f"--speed-envs: got {args.speed_envs!r}, expected comma-separated divisors of "
+                 "16384 (PPO's rollout), e.g. 8,64,256")
   for name in ("cap", "eval_interval", "speed_seconds"):
     value = getattr(args, name)
     if not (value > 0 and value != float("inf")):
@@ -239,10 +254,10 @@ def main(argv: Optional[list[str]] = None) -> int:
                          "machine": {"cpus": os.cpu_count(), "load_before": _load()}}
   if args.speed:
     out["speed"] = rows = speed(args)
-    print("| adapter (8 envs) | env steps/s (zero actions) | SB3 PPO training env steps/s | load |")
-    print("|---|---:|---:|---|")
+    print("| adapter | envs | env steps/s (zero actions) | SB3 PPO training env steps/s | load |")
+    print("|---|---:|---:|---:|---|")
     for r in rows:
-      print(f"| {r['adapter']} | {r['env_steps_per_s']:,.0f} | "
+      print(f"| {r['adapter']} | {r['num_envs']} | {r['env_steps_per_s']:,.0f} | "
             f"{r['ppo_train_env_steps_per_s']:,.0f} | {r['load']} |")
   else:
     runs = [run_one(a, t, args) for t in args.tasks for a in args.agents]
