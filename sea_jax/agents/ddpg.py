@@ -48,6 +48,7 @@ Public API:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import types
 from typing import Any, Callable, Mapping, NamedTuple, Optional
 
@@ -403,6 +404,7 @@ class EnvStep(NamedTuple):
   truncated: jax.Array  # [num_envs] bool: ended by the time limit only
 
 
+@functools.partial(profiling.scoped, profiling.ENV)
 def step_envs(env: Env, episode_length: int, action_repeat: int, env_state: EnvState,
               episode_steps: jax.Array, action: jax.Array, rng: jax.Array) -> EnvStep:
   """Steps a batch of envs, builds the transitions and resets the envs whose episode ended.
@@ -426,11 +428,6 @@ def step_envs(env: Env, episode_length: int, action_repeat: int, env_state: EnvS
   Returns:
     The new states, the transitions, and which episodes ended and how.
   """
-  with jax.named_scope(profiling.ENV):
-    return _step_envs(env, episode_length, action_repeat, env_state, episode_steps, action, rng)
-
-
-def _step_envs(env, episode_length, action_repeat, env_state, episode_steps, action, rng):
   out = base.repeat_step(env, env_state, action, action_repeat)
   terminated = out.done & ~out.truncation
   truncated = (out.truncation | (episode_steps + action_repeat >= episode_length)) & ~terminated

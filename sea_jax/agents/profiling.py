@@ -119,8 +119,9 @@ def _trace_events(trace_dir: str):
 
 
 def chunk_breakdown(compiled: Any, state: Any) -> dict[str, Any]:
-  """Runs the compiled `chunk` once more on `state` (its result discarded) and once under the
-  JAX profiler, and attributes the executed instructions' time to the named scopes.
+  """Runs the compiled `chunk` on `state` three times (a warm-up, a timed run, a run under the
+  JAX profiler; their results discarded) and attributes the executed instructions' time to the
+  named scopes.
 
   Args:
     compiled: `jax.jit(trainer.chunk).lower(state).compile()` (not donating `state`).
@@ -131,9 +132,14 @@ def chunk_breakdown(compiled: Any, state: Any) -> dict[str, Any]:
     exceed `chunk_s` where instructions run in parallel); `scopes`: `{scope: fraction of
     ops_s}` over `SCOPES` and `OTHER`; `events`: the number of events counted.
   """
+  return _chunk_breakdown(compiled, state)[0]
+
+
+def _chunk_breakdown(compiled: Any, state: Any) -> tuple[dict[str, Any], Any]:
+  """`chunk_breakdown`, and the output `(state, metrics)` of its untraced timed run."""
   jax.block_until_ready(compiled(state))  # first run effects (allocations) outside the timing
   t0 = time.perf_counter()
-  jax.block_until_ready(compiled(state))
+  output = jax.block_until_ready(compiled(state))
   chunk_s = time.perf_counter() - t0
   instructions = op_scopes(compiled.as_text())
   totals = {s: 0.0 for s in SCOPES + (OTHER,)}
@@ -151,7 +157,7 @@ def chunk_breakdown(compiled: Any, state: Any) -> dict[str, Any]:
   if not count or ops_s <= 0:
     raise RuntimeError("the profiler's trace holds no event of the chunk's instructions")
   return {"chunk_s": chunk_s, "ops_s": ops_s, "events": count,
-          "scopes": {k: v / ops_s for k, v in totals.items()}}
+          "scopes": {k: v / ops_s for k, v in totals.items()}}, output
 
 
 def breakdown(trainer: Any, state: Any,
@@ -174,8 +180,7 @@ def breakdown(trainer: Any, state: Any,
   t0 = time.perf_counter()
   compiled = jax.jit(trainer.chunk).lower(state).compile()
   compile_chunk_s = time.perf_counter() - t0
-  out = chunk_breakdown(compiled, state)
-  new_state, metrics = jax.block_until_ready(compiled(state))
+  out, (new_state, metrics) = _chunk_breakdown(compiled, state)  # the untraced run's output
   t0 = time.perf_counter()
   parallel.to_host(metrics)
   trainer.env_steps(new_state)

@@ -43,10 +43,10 @@ PROG = "sea-jax"
 EXIT_OK = 0
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
-PROFILE_FILE = "profile.json"
-"""`sea-jax train --profile`'s output in the run directory (`agents.profiling.breakdown`)."""
 """Exit code of a session stopped by Ctrl-C (128 + SIGINT, the shell's convention); a session
 stopped by `max_chunks` did what it was asked and exits with 0."""
+PROFILE_FILE = "profile.json"
+"""`sea-jax train --profile`'s output in the run directory (`agents.profiling.breakdown`)."""
 RUN_OPTIONS = {"checkpoint_every": None, "keep_checkpoints": 2, "eval_episodes": None,
                "tensorboard": False}
 """The run options stored in `config.json` (`run`), with their defaults."""
