@@ -37,7 +37,7 @@ import tempfile
 from typing import Any, Optional
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from time_to_solve import _load  # noqa: E402  (the same load-average reading as its table)
+from time_to_solve import _load, aggregate  # noqa: E402  (the same load reading and seed rows)
 
 AGENTS = ("sb3_ppo", "sb3_td3")
 TASKS = ("reach", "seed")
@@ -161,13 +161,17 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
           "status": run.get("status", "ok")}
 
 
-def run_one(agent: str, task: str, args: argparse.Namespace) -> dict[str, Any]:
+def run_one(agent: str, task: str, seed: int, args: argparse.Namespace,
+            cpus: Optional[set[int]] = None) -> dict[str, Any]:
+  """One run in its own process (pinned to `cpus` where given); its record."""
   with tempfile.TemporaryDirectory() as tmp:
     record = os.path.join(tmp, "run.json")
     cmd = [sys.executable, __file__, "--worker", "--record", record, "--agents", agent,
            "--tasks", task, "--cap", str(args.cap), "--eval-interval", str(args.eval_interval),
-           "--adapter", args.adapter, "--seed", str(args.seed)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.cap + 300)
+           "--adapter", args.adapter, "--seed", str(seed)]
+    pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.cap + 300,
+                          preexec_fn=pin)
     if os.path.exists(record):
       with open(record) as f:
         run = json.load(f)
@@ -176,7 +180,59 @@ def run_one(agent: str, task: str, args: argparse.Namespace) -> dict[str, Any]:
     if proc.returncode != 0:
       run["status"] = f"failed (exit {proc.returncode})"
       run["log_tail"] = proc.stderr[-2000:]
+    run["seed"] = seed
+    run["cpus"] = sorted(cpus) if cpus else None
     return run
+
+
+def run_all(args: argparse.Namespace, seeds: list[int]) -> list[dict[str, Any]]:
+  """Every (agent, task, seed) run, `args.parallel` at a time (each pinned to its own core when
+  more than one)."""
+  import concurrent.futures
+  cores = sorted(os.sched_getaffinity(0))
+  slots = [{cores[i]} for i in range(args.parallel)] if args.parallel > 1 else [None]
+  free = list(range(len(slots)))
+  jobs = [(a, t, s) for s in seeds for t in args.tasks for a in args.agents]
+
+  def run(job):
+    slot = free.pop()
+    try:
+      print(f"[{time.strftime('%H:%M:%S')}] {job[0]} {job[1]} seed {job[2]} (load {_load()})",
+            flush=True)
+      result = run_one(*job, args, cpus=slots[slot])
+      row = summarize(result)
+      print(f"  {job[0]} {job[1]} seed {job[2]}: solved={row['solved']} "
+            f"best={row['best_success_rate']} status={row['status']}", flush=True)
+      return result
+    finally:
+      free.append(slot)
+
+  with concurrent.futures.ThreadPoolExecutor(len(slots)) as pool:
+    return list(pool.map(run, jobs))
+
+
+def print_table(rows: list[dict[str, Any]], cap: float) -> None:
+  """SB3's rows and the project's (both aggregated over seeds: median [min-max])."""
+  def fmt(r, key, spec, scale=1.0, unit=""):
+    v, span = r.get(key), r.get(f"{key}_range")
+    if v is None:
+      return "-"
+    text = format(v * scale, spec) + unit
+    if span and len(r.get("seeds") or []) > 1 and span[0] != span[1]:
+      text += " [" + "-".join(format(x * scale, spec) if x is not None else ">cap"
+                              for x in span) + "]"
+    return text
+
+  print(f"| agent | task | solved (cap {cap:.0f} s) | time to solve | env steps | best success "
+        "| median final error | training env steps/s |")
+  print("|---|---|---|---:|---:|---:|---:|---:|")
+  for r in sorted(rows, key=lambda r: (r["task"], r["agent"])):
+    n = len(r.get("seeds") or [None])
+    print(f"| {r['agent']} | {r['task']} | {r.get('solved_seeds', int(r['solved']))}/{n} | "
+          f"{fmt(r, 'time_to_solve_s', '.1f', unit=' s')} | "
+          f"{fmt(r, 'env_steps', '.2f', 1e-6, ' M')} | "
+          f"{fmt(r, 'best_success_rate', '.1f', 100, '%')} | "
+          f"{fmt(r, 'final_error_median', '.3g', unit=' rad')} | {fmt(r, 'train_sps', ',.0f')} |")
 
 
 def speed(args: argparse.Namespace) -> list[dict[str, Any]]:
@@ -219,7 +275,11 @@ def main(argv: Optional[list[str]] = None) -> int:
   parser.add_argument("--eval-interval", type=float, default=30.0,
                       help="seconds of training between evaluations (they count in the time)")
   parser.add_argument("--adapter", default="batched", choices=("batched", "dummy"))
-  parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--seeds", default="0,1,2",
+                      help="comma-separated training seeds (SB3's `seed`), one run each")
+  parser.add_argument("--parallel", type=int, default=1, choices=(1, 2),
+                      help="runs at a time; 2 pins each run to its own CPU core")
+  parser.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)  # a worker's
   parser.add_argument("--speed", action="store_true", help="measure the adapters' speed only")
   parser.add_argument("--speed-seconds", type=float, default=5.0)
   parser.add_argument("--speed-envs", default="8,64,256",
@@ -237,6 +297,15 @@ def main(argv: Optional[list[str]] = None) -> int:
   except ValueError:
     parser.error(f"--speed-envs: got {args.speed_envs!r}, expected comma-separated divisors of "
                  "16384 (PPO's rollout), e.g. 8,64,256")
+  try:
+    seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+      raise ValueError
+  except ValueError:
+    parser.error(f"--seeds: got {args.seeds!r}, expected distinct integers >= 0, e.g. 0,1,2")
+  if args.parallel > len(os.sched_getaffinity(0)):
+    parser.error(f"--parallel: got {args.parallel}, this machine has "
+                 f"{len(os.sched_getaffinity(0))} core(s)")
   for name in ("cap", "eval_interval", "speed_seconds"):
     value = getattr(args, name)
     if not (value > 0 and value != float("inf")):
@@ -260,25 +329,14 @@ def main(argv: Optional[list[str]] = None) -> int:
       print(f"| {r['adapter']} | {r['num_envs']} | {r['env_steps_per_s']:,.0f} | "
             f"{r['ppo_train_env_steps_per_s']:,.0f} | {r['load']} |")
   else:
-    runs = [run_one(a, t, args) for t in args.tasks for a in args.agents]
-    out["runs"] = runs
-    out["rows"] = rows = [summarize(r) for r in runs]
+    out["runs"] = runs = run_all(args, seeds)
+    out["seed_rows"] = seed_rows = [{**summarize(r), "seed": r["seed"]} for r in runs]
+    out["rows"] = rows = aggregate(seed_rows, extra_keys=("train_sps",))
     project = []
     if os.path.exists(args.project):
       with open(args.project) as f:
         project = [r for r in json.load(f).get("rows", []) if r["task"] in args.tasks]
-    print(f"| agent | task | solved (cap {args.cap:.0f} s) | time to solve | env steps | best "
-          "success | median final error | training env steps/s |")
-    print("|---|---|---|---:|---:|---:|---:|---:|")
-    for r in sorted(rows + project, key=lambda r: (r["task"], r["agent"])):
-      tts = f"{r['time_to_solve_s']:.1f} s" if r.get("time_to_solve_s") else "-"
-      sps = f"{r['train_sps']:,.0f}" if r.get("train_sps") else "-"
-      steps = f"{r['env_steps'] / 1e6:.2f} M" if r.get("env_steps") else "-"
-      best = r.get("best_success_rate")
-      err = r.get("final_error_median")
-      print(f"| {r['agent']} | {r['task']} | {'yes' if r['solved'] else 'no'} | {tts} | {steps} "
-            f"| {'-' if best is None else f'{100 * best:.1f}%'} | "
-            f"{'-' if err is None else f'{err:.3g} rad'} | {sps} |")
+    print_table(rows + project, args.cap)
   out["machine"]["load_after"] = _load()
   pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
   _write(args.out, out)

@@ -207,20 +207,38 @@ def worker(args: argparse.Namespace) -> None:
   if args.agent == "classical":
     return _classical(curve, task_env)
 
-  def score(metrics) -> dict[str, float]:
-    """The curve's point from TASK_SPEC's evaluation metrics (`loop.evaluation_metrics`)."""
-    keys = ("success_rate", "final_error_median", "final_error_p90", "final_speed_median",
-            "return_mean")
-    return {k: float(metrics[f"eval/{k}"]) for k in keys}
-
   config = agent_config(args.agent, args.task, json.loads(args.overrides))
   train_env = make.make_env(env_config(args.agent, args.task, args.backend))
-  curve.set(config=_jsonable(dataclasses.asdict(config)),
-            env_config=_jsonable(dataclasses.asdict(train_env.config)))
   module = agent_module(args.agent)
   if args.agent == "ppo_brax":
+    curve.set(config=_jsonable(dataclasses.asdict(config)),
+              env_config=_jsonable(dataclasses.asdict(train_env.config)))
     return _ppo_brax(curve, module, config, train_env, task_env, args.cap)
+  timed_training(curve, args, module, config, train_env, task_env)
 
+
+def score(metrics) -> dict[str, float]:
+  """A curve's point from TASK_SPEC's evaluation metrics (`loop.evaluation_metrics`)."""
+  keys = ("success_rate", "final_error_median", "final_error_p90", "final_speed_median",
+          "return_mean", "action_saturation")
+  return {k: float(metrics[f"eval/{k}"]) for k in keys}
+
+
+def timed_training(curve: "Curve", args: argparse.Namespace, module, config, train_env,
+                   task_env, mjx_check: bool = True, training_clock: bool = False) -> None:
+  """Trains `module.make_trainer(config, train_env)` under the clock (see the module doc),
+  scoring on `task_env`, until the first solving evaluation or `args.cap`; then, outside the
+  timed part, the profile (`args.profile`) and the final policy on MJX (`mjx_check`).
+
+  `training_clock`: the clock (the cap, every point's `wall_s`) restarts at the first training
+  chunk, so imports and the chunk's compile are not counted (`ready_s` keeps when it started,
+  from the process start)."""
+  import jax
+  from sea_jax.agents import loop, parallel
+  from sea_jax.envs import evaluation
+  from sea_jax.envs import make
+  curve.set(config=_jsonable(dataclasses.asdict(config)),
+            env_config=_jsonable(dataclasses.asdict(train_env.config)))
   trainer = module.make_trainer(config, train_env)
   # The one host loop (sea_jax.agents.loop.run_chunks): it compiles the chunk ahead of time (a
   # column of the table) and the evaluation in a thread while the first chunks train; the hooks
@@ -233,8 +251,11 @@ def worker(args: argparse.Namespace) -> None:
 
   def on_phase(phase):
     if phase == "train" and clock["last_eval_end"] is None:
+      curve.set(ready_s=curve.now())
+      if training_clock:
+        curve.start = time.time()
+        curve.set(clock="training")
       clock["last_eval_end"] = curve.now()
-      curve.set(ready_s=clock["last_eval_end"])
 
   def on_chunk(p):
     if p.session_chunks == 1:
@@ -259,7 +280,8 @@ def worker(args: argparse.Namespace) -> None:
       clock["stop"] = True
 
   def should_stop(p):
-    return clock["stop"] or curve.now() >= args.cap
+    started = clock["last_eval_end"] is not None or not training_clock
+    return clock["stop"] or (started and curve.now() >= args.cap)
 
   hooks = loop.Hooks(on_chunk=on_chunk, on_eval=on_eval, should_stop=should_stop,
                      should_evaluate=should_evaluate, on_phase=on_phase)
@@ -271,7 +293,7 @@ def worker(args: argparse.Namespace) -> None:
     result = profiling.breakdown(trainer, state, evaluate_fn)
     result["compile_chunk_s"] = curve.data.get("compile_chunk_s", result["compile_chunk_s"])
     curve.set(breakdown=result)
-  if args.backend != "mjx":
+  if mjx_check and task_env.config.backend != "mjx":
     # Outside the timed part: the final policy on the reference backend.
     mjx_env = make.make_env(dataclasses.replace(task_env.config, backend="mjx"))
     mjx_eval = loop.task_spec_evaluation(mjx_env, trainer.make_policy, evaluation.EVAL_EPISODES,
@@ -352,8 +374,9 @@ def _jsonable(tree: Any) -> Any:
 def episode_length(run: dict[str, Any]) -> int:
   """Env steps of one training episode of a run (its env config's, or its task's default)."""
   from sea_jax.envs import env as env_lib
-  return (run.get("env_config") or {}).get("episode_length") or env_lib.TASK_EPISODE_LENGTH[
-      run["task"]]
+  config = run.get("env_config") or {}
+  return config.get("episode_length") or env_lib.TASK_EPISODE_LENGTH[config.get("task",
+                                                                                 run["task"])]
 
 
 def summarize(run: dict[str, Any]) -> dict[str, Any]:
@@ -378,11 +401,12 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
   }
 
 
-def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def aggregate(rows: list[dict[str, Any]], extra_keys: tuple[str, ...] = ()
+              ) -> list[dict[str, Any]]:
   """One row per (agent, task) over its seeds' rows (`summarize`), in their order: `seeds`,
-  `solved_seeds`, `solved` (a majority solved), and for each figure its median and `*_range`
-  `[min, max]` over the seeds that have it; `time_to_solve_s` counts an unsolved seed as slower
-  than every solved one (None where most seeds did not solve)."""
+  `solved_seeds`, `solved` (a majority solved), and for each figure (and each of `extra_keys`)
+  its median and `*_range` `[min, max]` over the seeds that have it; `time_to_solve_s` counts an
+  unsolved seed as slower than every solved one (None where most seeds did not solve)."""
   import numpy as np
 
   groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
@@ -400,7 +424,7 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     row["time_to_solve_s_range"] = [times[0], times[-1]] if solved and len(solved) == n else (
         [times[0], None] if solved else None)
     for key in ("env_steps", "episodes", "best_success_rate", "final_error_median",
-                "compile_chunk_s", "mjx_check_success_rate", "evaluations"):
+                "compile_chunk_s", "mjx_check_success_rate", "evaluations") + extra_keys:
       values = [r[key] for r in group if r.get(key) is not None]
       row[key] = float(np.median(values)) if values else None
       row[f"{key}_range"] = [min(values), max(values)] if values else None
@@ -419,21 +443,26 @@ def _load() -> str:
 
 
 def run_one(agent: str, task: str, cap: float, eval_interval: float, backend: str,
-            curve_path: pathlib.Path, overrides: dict[str, Any], profile: bool = False
-            ) -> dict[str, Any]:
-  """Starts the worker process of one run and waits for it (at most the cap and a grace)."""
+            curve_path: pathlib.Path, overrides: dict[str, Any], profile: bool = False,
+            script: str = __file__, cpus: Optional[set[int]] = None,
+            cache_dir: Optional[str] = None) -> dict[str, Any]:
+  """Starts the worker process of one run (`script --worker ...`, this one's by default) and
+  waits for it (at most the cap and a grace, and a grace for compiles); `cpus` pins it to
+  those CPU cores; `cache_dir` is the persistent compilation cache of a worker that uses one
+  (`SEA_JAX_CACHE_DIR`; off by default)."""
   start = time.time()
-  cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--agent", agent, "--task", task,
+  cmd = [sys.executable, os.path.abspath(script), "--worker", "--agent", agent, "--task", task,
          "--cap", str(cap), "--eval-interval", str(eval_interval), "--backend", backend,
          "--curve", str(curve_path), "--overrides", json.dumps(overrides),
          "--start", repr(start)] + (["--profile"] if profile else [])
   env = dict(os.environ)
   env.pop("JAX_COMPILATION_CACHE_DIR", None)
-  env["SEA_JAX_CACHE_DIR"] = "off"
-  grace = 120.0
+  env["SEA_JAX_CACHE_DIR"] = cache_dir or "off"
+  grace = 120.0 if cache_dir is None else 240.0  # a training clock's cap starts after compiles
   status = "ok"
   with open(curve_path.with_suffix(".log"), "w") as log:
-    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+    pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, preexec_fn=pin)
     try:
       proc.wait(timeout=cap + grace)
     except subprocess.TimeoutExpired:

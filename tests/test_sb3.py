@@ -67,3 +67,37 @@ def test_sb3_wrappers_and_ppo_run_on_it(venv):
   assert model.num_timesteps >= 48
   # SB3 logs TASK_SPEC's success from our infos.
   assert len(model.ep_success_buffer) > 0
+
+
+def test_compare_driver_runs_each_seed_and_tables_median_and_range(tmp_path, monkeypatch,
+                                                                   capsys):
+  import importlib.util
+  import json
+  import pathlib
+  import sys
+  bench = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
+  sys.path.insert(0, str(bench))
+  spec = importlib.util.spec_from_file_location("sb3_compare", bench / "sb3_compare.py")
+  compare = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(compare)
+  seen = []
+
+  def run_one(agent, task, seed, args, cpus=None):
+    seen.append((agent, task, seed))
+    curve = [dict(wall_s=30.0, env_steps=1000 * (seed + 1), success_rate=0.2 + 0.1 * seed,
+                  final_error_median=0.5, train_sps=100.0 * (seed + 1))]
+    return {"agent": agent, "task": task, "seed": seed, "curve": curve}
+
+  monkeypatch.setattr(compare, "run_one", run_one)
+  out = tmp_path / "cmp.json"
+  assert compare.main(["--agents", "sb3_td3", "--tasks", "reach", "--seeds", "0,1,2",
+                       "--project", str(tmp_path / "none.json"), "--out", str(out)]) == 0
+  assert seen == [("sb3_td3", "reach", s) for s in (0, 1, 2)]
+  row = json.loads(out.read_text())["rows"][0]
+  assert row["solved_seeds"] == 0 and row["best_success_rate"] == pytest.approx(0.3)
+  assert row["train_sps"] == 200.0 and row["train_sps_range"] == [100.0, 300.0]
+  assert "| sb3_td3 | reach | 0/3 | - | 0.00 M [0.00-0.00] | 30.0% [20.0-40.0] |" in (
+      capsys.readouterr().out)
+  with pytest.raises(SystemExit) as e:
+    compare.main(["--seeds", "0,0", "--out", str(out)])
+  assert e.value.code == 2

@@ -108,7 +108,8 @@ def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
   `eval/success_rate` is the solve criterion's quantity; `eval/episode_success` and
   `eval/episode_final_error` repeat the mean success and final error under the names of
   Brax's evaluator, which every `Trainer.evaluate` reports. `eval/episodes` is the number of
-  episodes (TASK_SPEC: 256).
+  episodes (TASK_SPEC: 256); `eval/action_saturation` the fraction of action components at the
+  limit (`evaluation.SATURATED`), over every step of every episode.
   """
   success = result.success.astype(jnp.float32)
   return {
@@ -123,6 +124,7 @@ def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
       "eval/return_mean": jnp.mean(result.episode_return),
       "eval/peak_torque_max": jnp.max(result.peak_torque),
       "eval/blowups": jnp.sum(result.blowups),
+      "eval/action_saturation": jnp.mean(result.action_saturation),
       "eval/episodes": jnp.asarray(result.success.shape[0], jnp.float32),
   }
 

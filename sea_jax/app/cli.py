@@ -86,6 +86,12 @@ def _check_ints(obj: Any, spec: Sequence[tuple[str, int]]) -> None:
 class TrainOptions:
   """`sea-jax train`: train a controller; the run directory gets config, metrics, checkpoints."""
 
+  preset: Optional[Literal["paper"]] = None
+  """Start from a named setup instead of the tuned defaults: `paper` is the source paper's
+  (Clark, Guan, Kamat) training setup for --algo ddpg or ppo (sea_jax.agents.paper): `seed` in
+  torque mode, massless rotors with PyBullet's velocity clamp (a defect reproduction), eq. (3)'s
+  reward, one env, action repeat 1, no observation normalization, OU noise (DDPG) or the KL
+  penalty (PPO). Other flags change it further."""
   resume: Optional[str] = None
   """Continue the run in this directory from its latest checkpoint, with its config. Flags may
   only change how long it goes on (--<algo>.num-timesteps, --<algo>.stop-success-rate) and what
@@ -424,12 +430,29 @@ def _default_agent_config(algo: str):
   return config_cls(**overrides)
 
 
-def _train_args_class(algo: str) -> type:
-  """`TrainOptions` plus `--algo`, `--task`, `--env.*` and the algorithm's config (`--<algo>.*`)."""
+def _preset_defaults(algo: str, preset: str) -> tuple[Any, Any]:
+  """`(env config, agent config)` of `--preset` (the paper's: `sea_jax.agents.paper.setup`),
+  stopping once it solves the task like the CLI's defaults."""
+  from sea_jax.agents import paper
+  from sea_jax.envs import evaluation
+  if algo not in paper.ALGOS:
+    raise CliError(f"--preset {preset}: got --algo {algo}, allowed "
+                   f"{', '.join(paper.ALGOS)} (the source paper's learners)")
+  env_config, agent = paper.setup(algo, stop_success_rate=evaluation.SOLVE_RATE)
+  return env_config, agent
+
+
+def _train_args_class(algo: str, preset: Optional[str] = None) -> type:
+  """`TrainOptions` plus `--algo`, `--task`, `--env.*` and the algorithm's config (`--<algo>.*`),
+  their defaults the tuned ones or `preset`'s."""
   from sea_jax.envs import env as env_lib
   _, config_cls = _algo_module(algo)
-  default = _default_agent_config(algo)
   env_flags = _env_flags_class()
+  if preset is None:
+    default, default_env, default_task = _default_agent_config(algo), env_flags(), DEFAULT_TASK
+  else:
+    env_config, default = _preset_defaults(algo, preset)
+    default_env, default_task = env_flags.from_config(env_config), env_config.task
   algo_help = (f"Learning algorithm: {', '.join(ALGOS)}; its settings are the --<algo>.* flags "
                f"(`{PROG} train --algo <algo> --help` lists them).")
   task_help = ("TASK_SPEC task: `reach` (random starts and goals, 5 s), `seed` (the paper's "
@@ -444,9 +467,9 @@ def _train_args_class(algo: str) -> type:
       [("algo", Annotated[algo_type, tyro.conf.arg(help=algo_help)],
         dataclasses.field(default=algo)),
        ("task", Annotated[task_type, tyro.conf.arg(help=task_help)],
-        dataclasses.field(default=DEFAULT_TASK)),
+        dataclasses.field(default=default_task)),
        ("env", Annotated[env_flags, tyro.conf.arg(help=env_flags.__doc__)],
-        dataclasses.field(default_factory=env_flags)),
+        dataclasses.field(default_factory=lambda: default_env)),
        (_algo_field(algo), Annotated[config_cls, tyro.conf.arg(help=config_help)],
         dataclasses.field(default_factory=lambda: default))],
       bases=(TrainOptions,), frozen=True)
@@ -530,7 +553,10 @@ def cmd_train(argv: Sequence[str], context: _Context) -> int:
     for flag in ("--name", "--runs-dir"):
       if _peek(argv, flag) is not None:
         raise CliError(f"{flag} names a new run directory; it cannot go with --resume {resume}")
-  cls = _train_args_class(algo)
+  preset = _peek(argv, "--preset")
+  if preset is not None and stored is not None:
+    raise CliError(f"--preset {preset} sets up a new run; it cannot go with --resume {resume}")
+  cls = _train_args_class(algo, preset if preset in ("paper",) else None)
   default = _args_from_spec(stored, cls, resume) if stored else None
   args = _parse(cls, argv, prog, default)
   if stored is None:

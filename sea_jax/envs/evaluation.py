@@ -23,6 +23,9 @@ EVAL_SEED = 20240611
 """TASK_SPEC's fixed evaluation seed (the keys of the 256 evaluation episodes derive from it)."""
 EVAL_EPISODES = 256
 SOLVE_RATE = 0.9
+SATURATED = 0.99
+"""|a| at or above which an action component counts as at its limit (`EvalResult.action_saturation`:
+in torque mode, the motor torque at +-the torque limit, the source paper's DDPG failure signature)."""
 
 PolicyFn = Callable[[State, jax.Array], jax.Array]
 
@@ -47,6 +50,7 @@ class EvalResult(NamedTuple):
   peak_torque: jax.Array  # [E] max |tau_m| over the episode, Nm
   blowups: jax.Array  # [E] 1 where the physics blew up
   peak_contact_force: jax.Array | None = None  # [E] max contact normal force over the episode, N
+  action_saturation: jax.Array | None = None  # [E] fraction of action components at the limit
 
   @property
   def success_rate(self) -> jax.Array:
@@ -65,6 +69,8 @@ class EvalResult(NamedTuple):
         "peak_torque_max": float(np.max(np.asarray(self.peak_torque))),
         "blowups": float(np.sum(np.asarray(self.blowups))),
         "episodes": int(err.shape[0]),
+        **({} if self.action_saturation is None else {
+            "action_saturation_mean": float(np.mean(np.asarray(self.action_saturation)))}),
         **({} if self.peak_contact_force is None else {
             "peak_contact_force_median": float(np.median(np.asarray(self.peak_contact_force))),
             "peak_contact_force_max": float(np.max(np.asarray(self.peak_contact_force)))}),
@@ -95,9 +101,13 @@ def evaluate(env, policy_fn: PolicyFn, num_episodes: int = EVAL_EPISODES,
   act_keys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
 
   def body(carry, t):
-    state, ret, peak, dead = carry
+    state, ret, peak, dead, saturated, alive = carry
     rng = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
     action = jax.vmap(policy_fn)(state, rng)
+    # The env clips actions to [-1, 1] (NaN -> 0): count the components it applies at the limit.
+    at_limit = jnp.abs(jnp.nan_to_num(action)) >= SATURATED
+    saturated = saturated + jnp.where(dead, 0.0, jnp.mean(at_limit.astype(jnp.float32), axis=-1))
+    alive = alive + jnp.where(dead, 0.0, 1.0)
     nstate = jax.vmap(env.step)(state, action)
     # Freeze an env once it blew up (done), so its failure is kept to the end.
     nstate = jax.tree.map(
@@ -106,18 +116,20 @@ def evaluate(env, policy_fn: PolicyFn, num_episodes: int = EVAL_EPISODES,
     ret = ret + jnp.where(dead, 0.0, nstate.reward)
     peak = jnp.maximum(peak, nstate.metrics["max_torque"])
     dead = dead | (nstate.done > 0)
-    return (nstate, ret, peak, dead), None
+    return (nstate, ret, peak, dead, saturated, alive), None
 
   zeros = jnp.zeros(num_episodes)
-  init = (state, zeros, zeros, jnp.zeros(num_episodes, bool))
-  (state, ret, peak, dead), _ = jax.lax.scan(body, init, jnp.arange(env.episode_length))
+  init = (state, zeros, zeros, jnp.zeros(num_episodes, bool), zeros, zeros)
+  (state, ret, peak, dead, saturated, alive), _ = jax.lax.scan(
+      body, init, jnp.arange(env.episode_length))
   js = jax.vmap(env.joint_state)(state.pipeline_state)
   outcome = jax.vmap(env.final_outcome)(state)
   speed = jnp.max(jnp.abs(js["qvel"]), axis=-1)
   return EvalResult(success=outcome.success & ~dead, final_error=outcome.final_error,
                     final_speed=speed, episode_return=ret, peak_torque=peak,
                     blowups=dead.astype(jnp.float32),
-                    peak_contact_force=outcome.peak_contact_force)
+                    peak_contact_force=outcome.peak_contact_force,
+                    action_saturation=saturated / jnp.maximum(alive, 1.0))
 
 
 def record_episode(env, policy_fn: PolicyFn, episode: int = 0,
