@@ -88,14 +88,8 @@ def main(argv: Optional[list[str]] = None) -> int:
   args = parser.parse_args(argv)
   allowed = time_to_solve.AGENTS + tuple(a for a in time_to_solve.OPTIONAL_AGENTS
                                          if a != "ppo_brax")
-  agents = [a for a in args.agents.split(",") if a]
-  tasks = [t for t in args.tasks.split(",") if t]
-  for a in agents:
-    if a not in allowed:
-      parser.error(f"--agents: got {a!r}, allowed {allowed}")
-  for t in tasks:
-    if t not in time_to_solve.TASKS:
-      parser.error(f"--tasks: got {t!r}, allowed {time_to_solve.TASKS}")
+  agents = time_to_solve.parse_list(parser, "--agents", args.agents, allowed)
+  tasks = time_to_solve.parse_list(parser, "--tasks", args.tasks, time_to_solve.TASKS)
   if args.warm_chunks < 0:
     parser.error(f"--warm-chunks: got {args.warm_chunks}, expected an integer >= 0")
 

@@ -37,7 +37,8 @@ import tempfile
 from typing import Any, Optional
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
-from time_to_solve import _load, aggregate  # noqa: E402  (the same load reading and seed rows)
+from time_to_solve import (  # noqa: E402  (the same load reading, seeds and table cells)
+    _load, aggregate, format_range, parse_seeds, run_pinned)
 
 AGENTS = ("sb3_ppo", "sb3_td3")
 TASKS = ("reach", "seed")
@@ -188,41 +189,23 @@ def run_one(agent: str, task: str, seed: int, args: argparse.Namespace,
 def run_all(args: argparse.Namespace, seeds: list[int]) -> list[dict[str, Any]]:
   """Every (agent, task, seed) run, `args.parallel` at a time (each pinned to its own core when
   more than one)."""
-  import concurrent.futures
-  cores = sorted(os.sched_getaffinity(0))
-  slots = [{cores[i]} for i in range(args.parallel)] if args.parallel > 1 else [None]
-  free = list(range(len(slots)))
   jobs = [(a, t, s) for s in seeds for t in args.tasks for a in args.agents]
 
-  def run(job):
-    slot = free.pop()
-    try:
-      print(f"[{time.strftime('%H:%M:%S')}] {job[0]} {job[1]} seed {job[2]} (load {_load()})",
-            flush=True)
-      result = run_one(*job, args, cpus=slots[slot])
-      row = summarize(result)
-      print(f"  {job[0]} {job[1]} seed {job[2]}: solved={row['solved']} "
-            f"best={row['best_success_rate']} status={row['status']}", flush=True)
-      return result
-    finally:
-      free.append(slot)
+  def run(job, cpus):
+    print(f"[{time.strftime('%H:%M:%S')}] {job[0]} {job[1]} seed {job[2]} (load {_load()})",
+          flush=True)
+    result = run_one(*job, args, cpus=cpus)
+    row = summarize(result)
+    print(f"  {job[0]} {job[1]} seed {job[2]}: solved={row['solved']} "
+          f"best={row['best_success_rate']} status={row['status']}", flush=True)
+    return result
 
-  with concurrent.futures.ThreadPoolExecutor(len(slots)) as pool:
-    return list(pool.map(run, jobs))
+  return run_pinned(jobs, args.parallel, run)
 
 
 def print_table(rows: list[dict[str, Any]], cap: float) -> None:
   """SB3's rows and the project's (both aggregated over seeds: median [min-max])."""
-  def fmt(r, key, spec, scale=1.0, unit=""):
-    v, span = r.get(key), r.get(f"{key}_range")
-    if v is None:
-      return "-"
-    text = format(v * scale, spec) + unit
-    if span and len(r.get("seeds") or []) > 1 and span[0] != span[1]:
-      text += " [" + "-".join(format(x * scale, spec) if x is not None else ">cap"
-                              for x in span) + "]"
-    return text
-
+  fmt = format_range
   print(f"| agent | task | solved (cap {cap:.0f} s) | time to solve | env steps | best success "
         "| median final error | training env steps/s |")
   print("|---|---|---|---:|---:|---:|---:|---:|")
@@ -297,12 +280,7 @@ def main(argv: Optional[list[str]] = None) -> int:
   except ValueError:
     parser.error(f"--speed-envs: got {args.speed_envs!r}, expected comma-separated divisors of "
                  "16384 (PPO's rollout), e.g. 8,64,256")
-  try:
-    seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-      raise ValueError
-  except ValueError:
-    parser.error(f"--seeds: got {args.seeds!r}, expected distinct integers >= 0, e.g. 0,1,2")
+  seeds = parse_seeds(parser, args.seeds)
   if args.parallel > len(os.sched_getaffinity(0)):
     parser.error(f"--parallel: got {args.parallel}, this machine has "
                  f"{len(os.sched_getaffinity(0))} core(s)")

@@ -35,7 +35,6 @@ import time
 _T_IMPORT = time.time()  # the worker's clock, when it is one, starts before its imports
 
 import argparse
-import concurrent.futures
 import json
 import os
 import pathlib
@@ -94,16 +93,7 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def print_table(rows: list[dict[str, Any]], cap: float) -> None:
   """The study's table in Markdown (medians [min-max] over the seeds)."""
-  def fmt(r, key, spec, scale=1.0, unit=""):
-    v, span = r.get(key), r.get(f"{key}_range")
-    if v is None:
-      return "-"
-    text = format(v * scale, spec) + unit
-    if span and len(r.get("seeds") or []) > 1 and span[0] != span[1]:
-      text += " [" + "-".join(format(x * scale, spec) if x is not None else ">cap"
-                              for x in span) + "]"
-    return text
-
+  fmt = time_to_solve.format_range
   print(f"\n| learner | row: switched to the project's | solved | time to solve (cap {cap:.0f} s) "
         "| env steps | success | median final error | torques at the limit |")
   print("|---|---|---|---:|---:|---:|---:|---:|")
@@ -140,27 +130,16 @@ def main(argv: Optional[list[str]] = None) -> int:
   if args.worker:
     worker(args)
     return 0
-  agents = [a for a in args.agents.split(",") if a]
-  rows = [r for r in args.rows.split(",") if r]
-  for a in agents:
-    if a not in AGENTS:
-      parser.error(f"--agents: got {a!r}, allowed {AGENTS}")
-  for r in rows:
-    if r not in ROWS:
-      parser.error(f"--rows: got {r!r}, allowed {tuple(ROWS)}")
-  try:
-    seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
-  except ValueError:
-    parser.error(f"--seeds: got {args.seeds!r}, expected comma-separated integers, e.g. 0,1,2")
-  if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-    parser.error(f"--seeds: got {args.seeds!r}, expected distinct integers >= 0, e.g. 0,1,2")
+  agents = time_to_solve.parse_list(parser, "--agents", args.agents, AGENTS)
+  rows = time_to_solve.parse_list(parser, "--rows", args.rows, tuple(ROWS))
+  seeds = time_to_solve.parse_seeds(parser, args.seeds)
   for name in ("cap", "eval_interval"):
     value = getattr(args, name)
     if not (value > 0 and value != float("inf")):
       parser.error(f"--{name.replace('_', '-')}: got {value}, must be a finite number > 0")
-  cores = sorted(os.sched_getaffinity(0))
-  if args.parallel > len(cores):
-    parser.error(f"--parallel: got {args.parallel}, this machine has {len(cores)} core(s)")
+  if args.parallel > len(os.sched_getaffinity(0)):
+    parser.error(f"--parallel: got {args.parallel}, this machine has "
+                 f"{len(os.sched_getaffinity(0))} core(s)")
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
   work = pathlib.Path(tempfile.mkdtemp(prefix="seed_paper_"))
@@ -169,36 +148,26 @@ def main(argv: Optional[list[str]] = None) -> int:
   # Seed by seed: the first seed's runs compile each row's programs into the study's cache, the
   # later seeds' (the same programs) load them.
   jobs = [(a, r, s) for s in seeds for a in agents for r in rows]
-  # Slot i runs on core i (--parallel 2) or on all cores (--parallel 1).
-  slots = [{cores[i]} for i in range(args.parallel)] if args.parallel > 1 else [None]
-  free = list(range(len(slots)))
 
-  def run(job):
+  def run(job, cpus):
     agent, row, seed = job
-    slot = free.pop()
-    try:
-      load = time_to_solve._load()
-      print(f"[{time.strftime('%H:%M:%S')}] {agent} {row} seed {seed} (cores "
-            f"{'all' if slots[slot] is None else sorted(slots[slot])}, load {load}) ...",
-            flush=True)
-      result = time_to_solve.run_one(agent, row, args.cap, args.eval_interval, "fused",
-                                     work / f"{agent}_{row}_{seed}.json", {"seed": seed},
-                                     script=__file__, cpus=slots[slot],
-                                     cache_dir=str(work / "xla_cache"))
-      result.update(seed=seed, load_before=load, load_after=time_to_solve._load(),
-                    date=time.strftime("%Y-%m-%d %H:%M:%S"))
-      r = summarize(result)
-      print(f"  {agent} {row} seed {seed}: solved={r['solved']} time={r['time_to_solve_s']} "
-            f"best={r['best_success_rate']} saturation={r['action_saturation']} "
-            f"status={r['status']}", flush=True)
-      return result
-    finally:
-      free.append(slot)
+    load = time_to_solve._load()
+    print(f"[{time.strftime('%H:%M:%S')}] {agent} {row} seed {seed} (cores "
+          f"{'all' if cpus is None else sorted(cpus)}, load {load}) ...", flush=True)
+    result = time_to_solve.run_one(agent, row, args.cap, args.eval_interval, "fused",
+                                   work / f"{agent}_{row}_{seed}.json", {"seed": seed},
+                                   script=__file__, cpus=cpus, cache_dir=str(work / "xla_cache"))
+    result.update(seed=seed, load_before=load, load_after=time_to_solve._load(),
+                  date=time.strftime("%Y-%m-%d %H:%M:%S"))
+    r = summarize(result)
+    print(f"  {agent} {row} seed {seed}: solved={r['solved']} time={r['time_to_solve_s']} "
+          f"best={r['best_success_rate']} saturation={r['action_saturation']} "
+          f"status={r['status']}", flush=True)
+    return result
 
   machine = {"cpu_count": os.cpu_count(), "parallel": args.parallel,
              "load_at_start": time_to_solve._load()}
-  with concurrent.futures.ThreadPoolExecutor(len(slots)) as pool:
-    runs = list(pool.map(run, jobs))
+  runs = time_to_solve.run_pinned(jobs, args.parallel, run)
   machine["load_at_end"] = time_to_solve._load()
   seed_rows = [{**summarize(r), "seed": r["seed"]} for r in runs]
   table = aggregate(seed_rows)

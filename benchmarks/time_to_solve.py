@@ -442,6 +442,62 @@ def _load() -> str:
     return "unknown"
 
 
+def parse_list(parser: argparse.ArgumentParser, flag: str, text: str,
+               allowed: tuple[str, ...]) -> list[str]:
+  """The comma-separated names of `flag`, each checked against `allowed` (else exit 2)."""
+  names = [x for x in text.split(",") if x]
+  for name in names:
+    if name not in allowed:
+      parser.error(f"{flag}: got {name!r}, allowed {allowed}")
+  return names
+
+
+def parse_seeds(parser: argparse.ArgumentParser, text: str) -> list[int]:
+  """`--seeds`: distinct comma-separated integers >= 0 (else exit 2)."""
+  try:
+    seeds = [int(x) for x in text.split(",") if x.strip()]
+  except ValueError:
+    parser.error(f"--seeds: got {text!r}, expected comma-separated integers, e.g. 0,1,2")
+  if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+    parser.error(f"--seeds: got {text!r}, expected distinct integers >= 0, e.g. 0,1,2")
+  return seeds
+
+
+def run_pinned(jobs: list[Any], parallel: int, run: Any) -> list[Any]:
+  """`[run(job, cpus) for job in jobs]`, `parallel` at a time: with more than one, each run is
+  pinned to its own CPU core (`cpus`, a set); with one, `cpus` is None (every core)."""
+  import concurrent.futures
+  cores = sorted(os.sched_getaffinity(0))
+  if parallel > len(cores):
+    raise ValueError(f"--parallel: got {parallel}, this machine has {len(cores)} core(s)")
+  slots = [{cores[i]} for i in range(parallel)] if parallel > 1 else [None]
+  free = list(range(len(slots)))
+
+  def one(job):
+    slot = free.pop()
+    try:
+      return run(job, slots[slot])
+    finally:
+      free.append(slot)
+
+  with concurrent.futures.ThreadPoolExecutor(len(slots)) as pool:
+    return list(pool.map(one, jobs))
+
+
+def format_range(row: dict[str, Any], key: str, spec: str, scale: float = 1.0,
+                 unit: str = "") -> str:
+  """`row[key]` (a median over seeds) for a Markdown table, with its `[min-max]` over the seeds
+  where they differ (`>cap` for a seed that did not get there); `-` where there is none."""
+  value, span = row.get(key), row.get(f"{key}_range")
+  if value is None:
+    return "-"
+  text = format(value * scale, spec) + unit
+  if span and len(row.get("seeds") or []) > 1 and span[0] != span[1]:
+    text += " [" + "-".join(format(x * scale, spec) if x is not None else ">cap"
+                            for x in span) + "]"
+  return text
+
+
 def run_one(agent: str, task: str, cap: float, eval_interval: float, backend: str,
             curve_path: pathlib.Path, overrides: dict[str, Any], profile: bool = False,
             script: str = __file__, cpus: Optional[set[int]] = None,
@@ -517,20 +573,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     worker(args)
     return 0
 
-  agents = [a for a in args.agents.split(",") if a]
-  tasks = [t for t in args.tasks.split(",") if t]
-  for a in agents:
-    if a not in AGENTS + OPTIONAL_AGENTS:
-      parser.error(f"--agents: got {a!r}, allowed {AGENTS + OPTIONAL_AGENTS}")
-  for t in tasks:
-    if t not in TASKS:
-      parser.error(f"--tasks: got {t!r}, allowed {TASKS}")
-  try:
-    seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
-  except ValueError:
-    parser.error(f"--seeds: got {args.seeds!r}, expected comma-separated integers, e.g. 0,1,2")
-  if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-    parser.error(f"--seeds: got {args.seeds!r}, expected distinct integers >= 0, e.g. 0,1,2")
+  agents = parse_list(parser, "--agents", args.agents, AGENTS + OPTIONAL_AGENTS)
+  tasks = parse_list(parser, "--tasks", args.tasks, TASKS)
+  seeds = parse_seeds(parser, args.seeds)
   try:  # checked here, before any run starts
     overrides = parse_overrides(args.set)
     if "seed" in overrides:
@@ -617,11 +662,7 @@ def print_table(rows: list[dict[str, Any]], cap: float, machine: dict[str, Any])
   """The aggregated rows (`aggregate`): each figure's median over the seeds and, where there
   are several, its range in brackets."""
   def fmt(r, key, spec, width):
-    v, span = r.get(key), r.get(f"{key}_range")
-    text = format(v, spec) if v is not None else "-"
-    if span and len(r.get("seeds") or []) > 1 and span[0] != span[1]:
-      text += " [" + "-".join(format(x, spec) if x is not None else ">cap" for x in span) + "]"
-    return text.rjust(width)
+    return format_range(r, key, spec).rjust(width)
 
   print(f"\nTime to solve (cap {cap:.0f} s; {machine['cpu_count']} CPU cores; load "
         f"{machine['load_at_start']} -> {machine['load_at_end']}); medians over the seeds "
