@@ -18,7 +18,8 @@ deterministic policy in the env it trains in (the defect-reproduction arm in the
 it: the paper's claims are about its simulation), by TASK_SPEC's success test. Each row reports
 success, median final error, the fraction of the policy's torque components at the limit
 (|a| >= 0.99, `evaluation.SATURATED`, over every step of the 256 episodes: the paper's DDPG
-failure signature), time and env steps, median [min-max] over the seeds; where a run did not
+failure signature; in brackets the highest of the evaluations up to there, since the paper saw
+it "almost immediately"), time and env steps, median [min-max] over the seeds; where a run did not
 solve, success and error are its best evaluation's, saturation and env steps its last one's.
 
 `--parallel 2` runs two runs at a time, each pinned to its own CPU core (`--parallel 1`: one at a
@@ -82,20 +83,25 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
   solved = [p for p in points if p["success_rate"] >= 0.9]
   at = solved[0] if solved else (points[-1] if points else None)
   row["action_saturation"] = at.get("action_saturation") if at else None
+  # The highest over the evaluations up to there: DDPG's saturation in the paper came "almost
+  # immediately" and may fade later.
+  upto = points[:points.index(at) + 1] if at else []
+  row["action_saturation_peak"] = max((p["action_saturation"] for p in upto), default=None)
   row["row"] = run["task"]
   return row
 
 
 def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
   """`time_to_solve.aggregate` over the seeds, the saturation included."""
-  return time_to_solve.aggregate(rows, extra_keys=("action_saturation",))
+  return time_to_solve.aggregate(rows, extra_keys=("action_saturation",
+                                                  "action_saturation_peak"))
 
 
 def print_table(rows: list[dict[str, Any]], cap: float) -> None:
   """The study's table in Markdown (medians [min-max] over the seeds)."""
   fmt = time_to_solve.format_range
   print(f"\n| learner | row: switched to the project's | solved | time to solve (cap {cap:.0f} s) "
-        "| env steps | success | median final error | torques at the limit |")
+        "| env steps | success | median final error | torques at the limit (peak) |")
   print("|---|---|---|---:|---:|---:|---:|---:|")
   for r in rows:
     n = len(r.get("seeds") or [None])
@@ -104,7 +110,8 @@ def print_table(rows: list[dict[str, Any]], cap: float) -> None:
           f"{fmt(r, 'env_steps', '.2f', 1e-6, ' M')} | "
           f"{fmt(r, 'best_success_rate', '.1f', 100, '%')} | "
           f"{fmt(r, 'final_error_median', '.3g', unit=' rad')} | "
-          f"{fmt(r, 'action_saturation', '.1f', 100, '%')} |")
+          f"{fmt(r, 'action_saturation', '.1f', 100, '%')} "
+          f"({fmt(r, 'action_saturation_peak', '.1f', 100, '%')}) |")
 
 
 def main(argv: Optional[list[str]] = None) -> int:

@@ -129,13 +129,14 @@ def test_a_row_is_its_seeds_median_with_the_saturation_where_it_stopped(study, c
   # Unsolved: the saturation (and env steps) of the last evaluation, the median over seeds.
   assert paper_row["action_saturation"] == pytest.approx(0.71)
   assert paper_row["action_saturation_range"] == pytest.approx([0.70, 0.72])
+  assert paper_row["action_saturation_peak"] == pytest.approx(0.91)  # the first evaluation's
   assert all_row["solved_seeds"] == 3 and all_row["time_to_solve_s"] == 20.0
   assert all_row["action_saturation"] == pytest.approx(0.8)  # at the solving evaluation
   assert all_row["episodes"] == pytest.approx(2000 / 700)  # `seed`'s 700 steps per episode
   study.print_table(rows, 150.0)
   out = capsys.readouterr().out
   assert "| DDPG | paper | 0/3 | - |" in out and "| PPO | all | 3/3 | 20.0 s |" in out
-  assert "71.0% [70.0-72.0]" in out
+  assert "71.0% [70.0-72.0] (91.0% [90.0-92.0])" in out
 
 
 @pytest.mark.parametrize("argv, match", [
