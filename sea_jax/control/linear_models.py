@@ -30,8 +30,9 @@ The fit (`fit_linear_dynamics`), per time step, of the joint vector `w = [x_t, u
 3. Every component is standardized by `sqrt(diag(S_bar))` before the ridge, so that it acts alike
    on angles (rad), velocities (rad/s) and controls. Conditioning `x_{t+1}` on `z = [x_t, u_t]`
    gives the model: `[A_t B_t] = Sigma_yz (Sigma_zz + ridge I)^-1`,
-   `c_t = mu_y - [A_t B_t] mu_z`, `cov_t = Sigma_yy - [A_t B_t] Sigma_zy` (the residual
-   covariance, GPS's dynamics covariance), mapped back to physical units.
+   `c_t = mu_y - [A_t B_t] mu_z`, mapped back to physical units, and `cov_t` the residual
+   covariance (GPS's dynamics covariance: `Sigma_yy - [A_t B_t] Sigma_zy` in exact arithmetic),
+   computed from the residuals of the samples and of the prior's pseudo-samples.
 
 Which state: the arm's full mechanical state `x = [q, theta, q', theta']` (`[12]`; see
 `sea_jax.envs.model_based.arm_state`) is Markov: the next control step depends on it and the
@@ -104,13 +105,19 @@ def fit_linear_dynamics(x: ArrayLike, u: ArrayLike, prior_strength: ArrayLike = 
   szz = sigma[:, :nz, :nz] + ridge * jnp.eye(nz, dtype=w.dtype)
   szy = sigma[:, :nz, nz:]
   F = jnp.swapaxes(jnp.linalg.solve(szz, szy), -1, -2)  # [T, n, nz], standardized units
-  covz = sigma[:, nz:, nz:] - jnp.einsum("tij,tjk->tik", F, szy)
 
   # Back to physical units (z' = z / s_z, y' = y / s_y): [A B] = s_y F / s_z, c = mu_y - [A B] mu_z.
   s_z, s_y = scale[:nz], scale[nz:]
   AB = s_y[:, None] * F / s_z
   c = mu_t[:, nz:] - jnp.einsum("tij,tj->ti", AB, mu_t[:, :nz])
-  cov = s_y[:, None] * covz * s_y
+  # The residual covariance from the residuals themselves (and the prior's pseudo-samples'
+  # residual scatter), not as the Schur complement `Sigma_yy - F Sigma_zy`, which loses the
+  # small noise variance to cancellation in float32 where the states vary much more than it.
+  res = dev[..., nz:] - jnp.einsum("tij,ntj->nti", AB, dev[..., :nz])
+  wzz, wzy, wyy = within[:nz, :nz], within[:nz, nz:], within[nz:, nz:]
+  prior_res = (wyy - jnp.einsum("tij,jk->tik", AB, wzy) - jnp.einsum("ji,tkj->tik", wzy, AB)
+               + jnp.einsum("tij,jk,tlk->til", AB, wzz, AB))
+  cov = (jnp.einsum("nti,ntj->tij", res, res) + n0 * prior_res) / (N + n0)
   cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
   return LinearDynamics(A=AB[..., :n], B=AB[..., n:], c=c, cov=cov)
 
