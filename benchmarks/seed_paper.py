@@ -78,9 +78,10 @@ def worker(args: argparse.Namespace) -> None:
 
 def summarize(run: dict[str, Any]) -> dict[str, Any]:
   """`time_to_solve.summarize`, plus the action saturation at the last evaluation."""
+  from sea_jax.envs import evaluation
   row = time_to_solve.summarize(run)
   points = run.get("curve", [])
-  solved = [p for p in points if p["success_rate"] >= 0.9]
+  solved = [p for p in points if p["success_rate"] >= evaluation.SOLVE_RATE]
   at = solved[0] if solved else (points[-1] if points else None)
   row["action_saturation"] = at.get("action_saturation") if at else None
   # The highest over the evaluations up to there: DDPG's saturation in the paper came "almost

@@ -33,11 +33,13 @@ import dataclasses
 import types
 from typing import Any, Iterable, Mapping
 
+from sea_jax.agents import registry
 from sea_jax.envs import env as env_lib
 from sea_jax.sim import model as model_lib
 
 ALGOS = ("ddpg", "ppo")
-"""The paper's two learners: DDPG (`sea_jax.agents.ddpg`) and KL-penalty PPO (`sea_jax.agents.ppo`)."""
+"""The paper's two learners: DDPG (`sea_jax.agents.ddpg`) and KL-penalty PPO
+(`sea_jax.agents.ppo`)."""
 
 PAPER_ENV: Mapping[str, Any] = types.MappingProxyType(dict(
     task="seed", action_mode="torque", reward="paper", arm=model_lib.pybullet_defect()))
@@ -108,18 +110,12 @@ def setup(algo: str, causes: Iterable[str] = (), **config_overrides
 
 
 def _project(algo: str) -> dict[str, Any]:
-  if algo == "ddpg":
-    from sea_jax.agents import ddpg
-    return {**ddpg.SEA_SETTINGS, **_PROJECT["ddpg"]}
-  return dict(_PROJECT["ppo"])
+  module, _ = registry.ALGOS[algo].load()
+  return {**getattr(module, "SEA_SETTINGS", {}), **_PROJECT[algo]}
 
 
 def _config_class(algo: str) -> type:
-  if algo == "ddpg":
-    from sea_jax.agents import ddpg
-    return ddpg.DDPGConfig
-  from sea_jax.agents import ppo
-  return ppo.PPOConfig
+  return registry.ALGOS[algo].load()[1]
 
 
 def describe(algo: str, causes: Iterable[str] = ()) -> dict[str, Any]:
