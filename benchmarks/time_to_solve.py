@@ -65,7 +65,7 @@ from typing import Any, Optional
 
 AGENTS = ("ppo", "sac", "ddpg", "td3")
 OPTIONAL_AGENTS = ("ppo_brax", "dmp", "demo_dpg", "demo_dpg_linear", "demo_dpg_no_demo_phase",
-                   "demo_dpg_learn_dmp")
+                   "demo_dpg_learn_dmp", "ddpg_guided", "td3_guided")
 TASKS = ("seed", "reach", "reach-payload")
 DEFAULT_TASKS = ("seed", "reach")  # reach-payload (TASK_SPEC v2) on request: --tasks reach-payload
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
@@ -98,7 +98,8 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   PPO and SAC: the modules' defaults (tuned on `reach` in position mode); on `seed` in torque
   mode, PPO holds each torque for 5 control steps instead of 20 (SAC's default target entropy
   follows the action mode by itself, `sac.default_target_entropy`). DDPG and TD3: the DDPG
-  module's `SEA_SETTINGS`. The learning-from-demonstration rows (`sea_jax.agents.demo_dpg`, in
+  module's `SEA_SETTINGS`; `ddpg_guided` and `td3_guided` its `GUIDED_SETTINGS` (guided
+  exploration, `sea_jax.agents.guided`). The learning-from-demonstration rows (`sea_jax.agents.demo_dpg`, in
   position mode, their policy acting in `demo_dpg.policy_env(config, env, params)`): `demo_dpg`
   its defaults (deep), `demo_dpg_linear` the linear variant, `demo_dpg_no_demo_phase` without
   the critic's demonstration phase, `demo_dpg_learn_dmp` with DMP updates, and `dmp` the DMP
@@ -123,7 +124,8 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
     config = sac.SACConfig(**long)
   else:
     from sea_jax.agents import ddpg
-    config = ddpg.DDPGConfig(**{**ddpg.SEA_SETTINGS, "td3": agent == "td3", **long})
+    settings = ddpg.GUIDED_SETTINGS if agent.endswith("_guided") else ddpg.SEA_SETTINGS
+    config = ddpg.DDPGConfig(**{**settings, "td3": agent.startswith("td3"), **long})
   if not overrides:
     return config
   # Sequences arrive as JSON lists from the driver; the configs take tuples.
@@ -155,7 +157,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 def agent_module(agent: str):
   import importlib
   name = {"ppo": "ppo", "ppo_brax": "ppo", "sac": "sac", "ddpg": "ddpg", "td3": "ddpg",
-          "dmp": "demo_dpg"}.get(agent, "demo_dpg" if agent.startswith("demo_dpg") else None)
+          "ddpg_guided": "ddpg", "td3_guided": "ddpg", "dmp": "demo_dpg"}.get(agent, "demo_dpg" if agent.startswith("demo_dpg") else None)
   return importlib.import_module(f"sea_jax.agents.{name}")
 
 

@@ -1,6 +1,8 @@
 """Learning agents: one module per algorithm and the modules they share.
 
-Algorithms: `ppo` (Brax's PPO), `sac` (Brax's SAC), `ddpg` (DDPG and TD3). Shared: `base` (the
+Algorithms: `ppo` (Brax's PPO), `sac` (Brax's SAC), `ddpg` (DDPG and TD3, with noise or guided
+exploration: `guided`, GPS's local controllers), `demo_dpg` (learning from one demonstration),
+`paper` (the source paper's training setup). Shared: `base` (the
 run settings every agent config has, and the builder of its `Trainer`), `loop` (the `Trainer`
 contract and the host training loop), `parallel` (the device mesh over devices and
 processes), `networks`, `replay` (the on-device ring buffer).

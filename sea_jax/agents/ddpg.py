@@ -63,16 +63,20 @@ from jax.sharding import PartitionSpec as P
 
 from sea_jax.sim import validate
 from sea_jax.agents import base
+from sea_jax.agents import guided as guided_lib
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
 from sea_jax.agents import profiling
 from sea_jax.agents import replay
+from sea_jax.envs import env as env_lib
+from sea_jax.envs import model_based
 
 Params = Any
 AXIS = parallel.AXIS
 """Name of the mesh axis that envs and replay buffers are sharded along."""
 NOISE_TYPES = ("ou", "gaussian")
+EXPLORATIONS = ("noise", "guided")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,9 +138,26 @@ class DDPGConfig(base.OffPolicyConfig):
   """Normalize observations with running mean and std (Welford over all envs and devices)."""
   obs_clip: float = 10.0
   """Normalized observations are clipped to [-obs_clip, obs_clip]."""
+  exploration: str = "noise"
+  """'noise': the actor plus `exploration_noise` (after `warmup_steps` of uniform actions);
+  'guided': Guided Policy Search's local linear controllers, improved by iLQR on models fitted
+  to their own rollouts, drive the envs, and the actor learns to reproduce them
+  (`sea_jax.agents.guided`; a `SeaEnv`, whole episodes per iteration, `steps_per_chunk` a
+  multiple of the decisions of an episode; in torque mode `action_repeat=1`)."""
+  guided: guided_lib.GuidedConfig = dataclasses.field(default_factory=guided_lib.GuidedConfig)
+  """Settings of guided exploration (used with `exploration='guided'` only)."""
+  guided_alpha: float = 0.1
+  """Guided only: the actor's loss is TD3+BC's, `mean |mu(s) - teacher|^2 - lambda mean Q(s,
+  mu(s))` with `lambda = guided_alpha / mean |Q|`; 0: pure regression onto the controllers
+  (TD3+BC's own 2.5 let the critic pull the actor away from the controllers here: 0% success
+  after 1.5 M env steps on `reach-payload`)."""
 
   def __post_init__(self):
     super().__post_init__()
+    validate.choice("exploration", self.exploration, EXPLORATIONS)
+    if not isinstance(self.guided, guided_lib.GuidedConfig):
+      raise ValueError(f"guided: got {type(self.guided).__name__}, expected guided.GuidedConfig")
+    validate.real("guided_alpha", self.guided_alpha, low=0)
     validate.integer("policy_delay", self.policy_delay, low=1)
     validate.integer("warmup_steps", self.warmup_steps, low=0)
     validate.choice("exploration_noise", self.exploration_noise, NOISE_TYPES)
@@ -180,6 +201,17 @@ room (the CLI stops at the first solving evaluation). With the generic defaults
 (`action_repeat=1`) DDPG does not learn the arm."""
 
 
+GUIDED_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
+    SEA_SETTINGS, exploration="guided", num_envs=256, steps_per_chunk=100,
+    grad_updates_per_step=8, replay_size=102_400))
+"""`SEA_SETTINGS` with guided exploration (`DDPGConfig(**GUIDED_SETTINGS)`): 32 conditions of 8
+rollouts (4 of them driven by the actor) on 256 envs, one iteration (one episode) per chunk on
+the 500-step tasks at `action_repeat=5`, 8 gradient steps per vectorized step (the regression
+onto the controllers needs more than the critic alone), a light critic term (`guided_alpha`), a
+replay buffer of 4 iterations (a condition's lifetime: older labels are of retired controllers).
+See README, "Guided exploration", for what it reached on `reach-payload`."""
+
+
 def td3_config(**overrides) -> DDPGConfig:
   """`DDPGConfig(td3=True, **overrides)`: TD3 (Fujimoto et al.) with this module's defaults."""
   return DDPGConfig(td3=True, **overrides)
@@ -200,6 +232,8 @@ class Transition(NamedTuple):
     discount: `[]` 0 where the episode terminated at s_t+1, 1 otherwise (time-limit truncation
       included): the critic target bootstraps from s_t+1 with this factor.
     next_obs: `[obs_size]` raw observation s_t+1, the episode's own (before any reset).
+    teacher: `[action_size]` guided exploration only: the local controller's mean action at s_t,
+      which the actor learns to reproduce; None otherwise.
   """
 
   obs: jax.Array
@@ -207,6 +241,7 @@ class Transition(NamedTuple):
   reward: jax.Array
   discount: jax.Array
   next_obs: jax.Array
+  teacher: Optional[jax.Array] = None
 
 
 class PolicyParams(NamedTuple):
@@ -246,6 +281,8 @@ class TrainState:
     rng: `[2]` key of the run.
     env_steps: `[]` int32 env steps taken (all envs, all devices).
     grad_steps: `[]` int32 critic gradient steps taken.
+    conditions: guided exploration only (`[M]` per device, sharded): the local controllers and
+      their conditions (`guided.Conditions`); None otherwise.
   """
 
   actor_params: Params
@@ -263,9 +300,10 @@ class TrainState:
   rng: jax.Array
   env_steps: jax.Array
   grad_steps: jax.Array
+  conditions: Optional[guided_lib.Conditions] = None
 
 
-def _state_specs() -> TrainState:
+def _state_specs(guided: bool = False) -> TrainState:
   """Partition specs of `TrainState` (a pytree prefix): what is sharded along `AXIS`."""
   rep, shard = P(), P(AXIS)
   return TrainState(
@@ -273,7 +311,7 @@ def _state_specs() -> TrainState:
       actor_opt_state=rep, critic_opt_state=rep, normalizer=rep,
       replay=replay.ReplayState(data=shard, position=rep, size=rep),
       env_state=shard, noise=shard, episode_steps=shard, episode_metrics=shard,
-      rng=rep, env_steps=rep, grad_steps=rep)
+      rng=rep, env_steps=rep, grad_steps=rep, conditions=shard if guided else None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -370,6 +408,29 @@ def actor_loss(actor_params: Params, nets: DDPGNetworks, critic_params: Params,
   """
   q = nets.critic.apply(critic_params, obs, nets.actor.apply(actor_params, obs))
   return -jnp.mean(q[:, 0])
+
+
+def guided_actor_loss(actor_params: Params, nets: DDPGNetworks, critic_params: Params,
+                      obs: jax.Array, teacher: jax.Array, alpha: float) -> jax.Array:
+  """TD3+BC's actor objective toward the local controllers' actions (guided exploration):
+  `mean_b |mu(s_b) - teacher_b|^2 - lambda mean_b Q_1(s_b, mu(s_b))`, `lambda = alpha / mean |Q_1|`
+  (held fixed); `alpha = 0`: the regression alone (GPS's supervised step).
+
+  Args:
+    actor_params: the actor.
+    nets: the networks.
+    critic_params: the critics (held fixed).
+    obs: `[B, obs_size]` normalized observations.
+    teacher: `[B, action_size]` the controllers' mean actions.
+    alpha: weight of the critic's term.
+  """
+  action = nets.actor.apply(actor_params, obs)
+  regression = jnp.mean(jnp.sum((action - teacher)**2, axis=-1))
+  if alpha == 0.0:
+    return regression
+  q = nets.critic.apply(critic_params, obs, action)[:, 0]
+  lam = alpha / jax.lax.stop_gradient(jnp.mean(jnp.abs(q)) + 1e-6)
+  return regression - lam * jnp.mean(q)
 
 
 def exploration_noise(config: DDPGConfig, noise: jax.Array, rng: jax.Array
@@ -495,6 +556,9 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
   episode_length = layout.episode_length
 
   obs_size, action_size = env.observation_size, env.action_size
+  guided = config.exploration == "guided"
+  if guided:
+    num_decisions, num_conditions = _check_guided(config, env, layout, local_envs)
   nets = make_networks(config, obs_size, action_size)
   buffer = replay.make_ring_buffer(capacity)
   actor_opt = optax.adam(config.actor_learning_rate)
@@ -512,8 +576,16 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     critic_params = nets.critic.init(k_critic)
     env_state = jax.vmap(env.reset)(jax.random.split(base.device_rng(k_env), local_envs))
     zeros_obs = jnp.zeros((obs_size,), jnp.float32)
-    example = Transition(obs=zeros_obs, action=jnp.zeros((action_size,), jnp.float32),
-                         reward=jnp.zeros(()), discount=jnp.zeros(()), next_obs=zeros_obs)
+    zeros_action = jnp.zeros((action_size,), jnp.float32)
+    example = Transition(obs=zeros_obs, action=zeros_action, reward=jnp.zeros(()),
+                         discount=jnp.zeros(()), next_obs=zeros_obs,
+                         teacher=zeros_action if guided else None)
+    conditions = None
+    if guided:  # every env starts its condition's episode
+      conditions = guided_lib.initial_conditions(
+          env, base.device_rng(jax.random.fold_in(k_env, 1)), num_conditions, num_decisions,
+          config.action_repeat, config.guided)
+      env_state = jax.vmap(env.reset)(guided_lib.env_keys(conditions, config.guided.rollouts))
     return TrainState(
         actor_params=actor_params, critic_params=critic_params,
         target_actor_params=actor_params, target_critic_params=critic_params,
@@ -524,7 +596,8 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
         noise=jnp.zeros((local_envs, action_size)),
         episode_steps=jnp.zeros((local_envs,), jnp.int32),
         episode_metrics=_zero_episode_metrics(env_state),
-        rng=k_run, env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
+        rng=k_run, env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32),
+        conditions=conditions)
 
   # ---------------------------------------------------------------- one gradient step
   def update(ts: TrainState, rng) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -548,8 +621,12 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
                     grad_steps=grad_steps)
 
     def actor_and_targets(ts):
-      a_loss, a_grads = jax.value_and_grad(actor_loss)(
-          ts.actor_params, nets, ts.critic_params, obs)
+      if guided:
+        a_loss, a_grads = jax.value_and_grad(guided_actor_loss)(
+            ts.actor_params, nets, ts.critic_params, obs, batch.teacher, config.guided_alpha)
+      else:
+        a_loss, a_grads = jax.value_and_grad(actor_loss)(
+            ts.actor_params, nets, ts.critic_params, obs)
       a_grads = jax.lax.pmean(a_grads, AXIS)
       a_updates, actor_opt_state = actor_opt.update(a_grads, ts.actor_opt_state)
       actor_params = optax.apply_updates(ts.actor_params, a_updates)
@@ -587,6 +664,12 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
 
     out = step_envs(env, episode_length, config.action_repeat, ts.env_state, ts.episode_steps,
                     action, base.device_rng(k_reset))
+    ts = ts.replace(noise=jnp.where(out.done[:, None], 0.0, noise), rng=rng)
+    return record_and_learn(ts, out, k_learn)
+
+  def record_and_learn(ts: TrainState, out: EnvStep, k_learn
+                       ) -> tuple[TrainState, dict[str, jax.Array]]:
+    """Episode statistics, normalizer, replay insert, counters, then the gradient steps."""
     ep_metrics = {**{k: v + out.metrics[k] for k, v in ts.episode_metrics.items()
                      if k in out.metrics},
                   "reward": ts.episode_metrics["reward"] + out.transition.reward,
@@ -602,10 +685,9 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     ts = ts.replace(
         replay=buffer.insert(ts.replay, out.transition), normalizer=normalizer,
         env_state=out.env_state,
-        noise=jnp.where(out.done[:, None], 0.0, noise),
         episode_steps=jnp.where(out.done, 0, ts.episode_steps + config.action_repeat),
         episode_metrics=jax.tree.map(lambda v: jnp.where(out.done, 0.0, v), ep_metrics),
-        rng=rng, env_steps=ts.env_steps + config.num_envs * config.action_repeat)
+        env_steps=ts.env_steps + config.num_envs * config.action_repeat)
 
     learning = ts.env_steps >= config.warmup_steps
     ts, learn_metrics = learn(ts, k_learn, learning)
@@ -613,8 +695,68 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     step_metrics["learning"] = learning.astype(jnp.float32)
     return ts, step_metrics
 
+  # ---------------------------------------------------------------- guided exploration
+  def arm_states(env_state):
+    return jax.vmap(lambda d: model_based.arm_state(env, d))(env_state.pipeline_state)
+
+  def guided_step(ts: TrainState, k) -> tuple[TrainState, tuple]:
+    """Decision `k` of an iteration: the local controllers act (no auto-reset: the episodes
+    end together at the iteration's end)."""
+    rng, k_noise, k_learn = jax.random.split(ts.rng, 3)
+    x = arm_states(ts.env_state)
+    actor_action = None
+    if config.guided.actor_rollouts:
+      with jax.named_scope(profiling.POLICY):
+        actor_action = nets.actor.apply(ts.actor_params,
+                                        normalize(ts.env_state.obs, ts.normalizer))
+    action, teacher = guided_lib.actions(ts.conditions, x, k, config.guided.rollouts,
+                                         config.guided.noise, base.device_rng(k_noise),
+                                         actor_action, config.guided.actor_rollouts)
+    with jax.named_scope(profiling.ENV):
+      rep = base.repeat_step(env, ts.env_state, action, config.action_repeat)
+    terminated = rep.done & ~rep.truncation
+    truncated = (rep.truncation | (k == num_decisions - 1)) & ~terminated
+    transition = Transition(obs=ts.env_state.obs, action=action, reward=rep.reward,
+                            discount=1.0 - terminated.astype(jnp.float32),
+                            next_obs=rep.env_state.obs, teacher=teacher)
+    out = EnvStep(env_state=rep.env_state, transition=transition, metrics=rep.metrics,
+                  done=terminated | truncated, truncated=truncated)
+    ts, step_metrics = record_and_learn(ts.replace(rng=rng), out, k_learn)
+    return ts, (step_metrics, x, action)
+
+  def guided_iteration(ts: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One GPS iteration: an episode of every env, the C-step, the conditions' turnover."""
+    start = ts.replay.position
+    ts, (m, xs, us) = jax.lax.scan(guided_step, ts, jnp.arange(num_decisions))
+    xs = jnp.concatenate([xs, arm_states(ts.env_state)[None]]).swapaxes(0, 1)
+    rng, k_new = jax.random.split(ts.rng)
+    with jax.named_scope(profiling.UPDATE):
+      conditions, c_metrics = guided_lib.improve(ts.conditions, xs, us.swapaxes(0, 1),
+                                                 config.guided.rollouts, config.guided)
+      # The iteration's transitions (the last num_decisions inserts of local_envs rows) are
+      # relabelled with the improved controllers' actions.
+      labels = guided_lib.relabel(conditions, xs[:, :-1], config.guided.rollouts)
+      rows = (start + jnp.arange(num_decisions * local_envs)) % capacity
+      data = ts.replay.data
+      data = data._replace(teacher=data.teacher.at[rows].set(
+          labels.swapaxes(0, 1).reshape(-1, action_size)))
+      ts = ts.replace(replay=ts.replay._replace(data=data))
+    conditions = guided_lib.replace_aged(env, conditions, base.device_rng(k_new), num_decisions,
+                                         config.action_repeat, config.guided)
+    env_state = jax.vmap(env.reset)(guided_lib.env_keys(conditions, config.guided.rollouts))
+    env_state = jax.tree.map(lambda f, s: f.astype(s.dtype), env_state, ts.env_state)
+    ts = ts.replace(conditions=conditions, env_state=env_state, rng=rng)
+    return ts, {**m, **{k: jnp.broadcast_to(v, (num_decisions,)) for k, v in c_metrics.items()}}
+
+  def run_steps(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+    if not guided:
+      return jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
+    ts, m = jax.lax.scan(guided_iteration, ts, None,
+                         length=config.steps_per_chunk // num_decisions)
+    return ts, jax.tree.map(lambda v: v.reshape((-1,) + v.shape[2:]), m)
+
   def local_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
-    ts, m = jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
+    ts, m = run_steps(ts)
     sums = jax.lax.psum({k: jnp.sum(v) for k, v in m.items() if k.startswith("episode")}, AXIS)
     episodes = jnp.maximum(sums.pop("episodes"), 1.0)
     metrics = {f"train/{k}": v / episodes for k, v in sums.items()}
@@ -623,6 +765,9 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     metrics.update(base.learning_means(m, learn_keys))
     metrics["train/env_steps"] = ts.env_steps
     metrics["train/grad_steps"] = ts.grad_steps
+    if guided:
+      metrics.update({f"train/{k}": jax.lax.pmean(jnp.mean(m[k]), AXIS)
+                      for k in guided_lib.METRICS})
     return ts, metrics
 
   # ---------------------------------------------------------------- policy
@@ -636,9 +781,41 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     return policy
 
   return base.build_trainer(config, layout, base.Agent(
-      init=local_init, chunk=local_chunk, state_specs=_state_specs(), make_policy=make_policy,
+      init=local_init, chunk=local_chunk, state_specs=_state_specs(guided),
+      make_policy=make_policy,
       policy_params=lambda ts: PolicyParams(normalizer=ts.normalizer, actor=ts.actor_params),
       steps=lambda ts: ts.env_steps, env_steps_per_step=1))
+
+
+def _check_guided(config: DDPGConfig, env: Env, layout: base.Layout,
+                  local_envs: int) -> tuple[int, int]:
+  """`(decisions per episode, conditions per device)` of guided exploration, checked.
+
+  Raises:
+    ValueError: the env is not a `SeaEnv`; the envs do not divide into conditions;
+      `steps_per_chunk` is not a multiple of an episode's decisions; torque mode with
+      `action_repeat > 1` (the motor PD the controllers start from needs every control step).
+  """
+  if not isinstance(env, env_lib.SeaEnv):
+    raise ValueError(f"exploration: 'guided' needs a SeaEnv (its arm state and reference), "
+                     f"got {type(env).__name__}")
+  rollouts = config.guided.rollouts
+  if local_envs % rollouts:
+    raise ValueError(f"guided.rollouts: got {rollouts}, the {local_envs} envs per device must be "
+                     f"a multiple of it (rollouts per condition)")
+  num_decisions = layout.episode_length // config.action_repeat
+  if config.steps_per_chunk % num_decisions:
+    raise ValueError(f"steps_per_chunk: got {config.steps_per_chunk}, guided exploration runs "
+                     f"whole episodes: must be a multiple of the {num_decisions} decisions of one")
+  capacity = layout.local(config.replay_size)
+  if capacity < num_decisions * local_envs:
+    raise ValueError(f"replay_size: got {config.replay_size}, guided exploration relabels an "
+                     f"iteration's transitions: must hold at least one episode of all envs "
+                     f"({num_decisions * config.num_envs})")
+  if env.config.action_mode == "torque" and config.action_repeat != 1:
+    raise ValueError(f"action_repeat: got {config.action_repeat}, guided exploration in torque "
+                     f"mode needs 1 (its first controllers are a motor PD at every control step)")
+  return num_decisions, local_envs // rollouts
 
 
 def _zero_episode_metrics(env_state: EnvState) -> dict[str, jax.Array]:

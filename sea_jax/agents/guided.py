@@ -1,0 +1,376 @@
+"""Guided exploration: local linear models across the batch, control-limited iLQR, a trust region.
+
+The first source's "efficient exploration", after Guided Policy Search (Levine and Koltun 2013;
+Levine and Abbeel 2014, "Learning neural network policies with guided policy search under unknown
+dynamics"; Montgomery and Levine 2016, mirror-descent GPS): instead of noise around the actor, the
+envs are driven by time-varying linear controllers, one per *condition* (an episode's start,
+goal and hidden parameters), which are improved between iterations by iLQR on dynamics fitted
+to their own rollouts; the actor is trained to reproduce them (`sea_jax.agents.ddpg` with
+`exploration='guided'`).
+
+One iteration (one episode of every env, all envs in lockstep):
+
+1. Conditions: the `num_envs` envs form `M = num_envs / rollouts` conditions of `rollouts` envs
+   each; the envs of a condition reset from the same key, so they share the start, the goal and
+   (on `reach-payload`) the unknown payload and stiffness.
+2. Rollouts: every env runs its condition's controller plus Gaussian noise,
+   `u_k = clip(u_bar_k + k_k + K_k (x_k - x_bar_k) + noise * eps_k)`, at the agent's decisions
+   (`action_repeat` control steps each); `x` is the arm's Markov state
+   `model_based.arm_state = [q, theta, q', theta']` at each decision.
+3. Fit (`linear_models.fit_linear_dynamics`, per condition): `x_{k+1} = A_k x_k + B_k u_k + c_k`
+   from the condition's `rollouts` rollouts, with the pooled-data prior that makes a handful of
+   rollouts per step usable (GPS's); the vectorized batch gives every condition its own
+   rollouts, and the fit sees the condition's real parameters, which the nominal model lacks.
+4. C-step (`c_step`): `ilqr.ilqr` on the fitted model with the box limits `[-1, 1]` (Tassa et
+   al.'s projected-Newton QP) minimizes the task cost (`condition_cost`: link angles along a
+   quintic to the goal, velocities, the action's deviation from its reference, a heavy final
+   term) plus the trust region's penalty toward the previous controller,
+   `eta / (2 noise^2) |u - u_old(x)|^2`, the KL between the two controllers' Gaussian action
+   distributions (of std `noise`) at `x`. GPS's dual step on `eta`, done in parallel: iLQR is
+   solved for `eta * ETA_FACTORS` at once (`vmap`), and the smallest `eta` whose KL along the
+   new nominal, `mean_k |u_new - u_old|^2 / (2 noise^2)`, is within `kl_step` is taken (the
+   largest if none is); it is kept for the condition's next iteration.
+5. Conditions live for `condition_iterations` iterations (staggered, so `1 / L` of them are new
+   at each iteration); a new condition starts from `initial_controller`, the classical
+   controller (position mode: the quintic reference itself, which the env's internal PD tracks;
+   torque mode: Tomei's motor PD around it), and `eta = 1`.
+
+The actor is fit to the controllers' mean actions at the visited states, stored in the replay
+buffer beside each transition as the `teacher` action and relabelled after the C-step with the
+improved controller's action (`relabel`; GPS's supervised step follows its C-step, so no label
+is the classical controller's); the transitions feed the critic as always (`ddpg`); the actor's loss is TD3+BC's (Fujimoto and Gu 2021): `mean |mu(s) - teacher|^2
+- lambda mean Q(s, mu(s))` with `lambda = alpha / mean |Q|`, so `alpha = 0` is GPS's pure
+supervised step.
+
+Where this differs from GPS: the local controllers' noise is a fixed isotropic `noise` (GPS uses
+`Q_uu^-1` of the C-step), so the KL is the mean-action term only; the trust region is around the
+previous local controller (Levine and Abbeel 2014), not around the linearized actor (MDGPS);
+conditions are replaced as they age, so the actor sees many of them.
+
+Everything here is pure and un-jitted; `ddpg.make_trainer` calls it inside its chunk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from sea_jax.control import classical, ilqr, linear_models
+from sea_jax.envs import env as env_lib
+from sea_jax.envs import model_based
+from sea_jax.sim import validate
+
+ETA_FACTORS = (0.1, 0.3, 1.0, 3.0, 10.0, 100.0, 1e3, 1e4)
+"""The trust region's `eta` values solved at once, as factors on the condition's last `eta`."""
+ETA_RANGE = (1e-4, 1e6)
+"""`eta` is kept inside this range."""
+METRICS = ("guided_kl", "guided_eta", "guided_predicted_cost", "guided_model_error")
+"""The C-step's metrics (`improve`), `train/<name>` in a learner's chunk metrics."""
+
+
+@dataclasses.dataclass(frozen=True)
+class GuidedConfig:
+  """Settings of guided exploration (see the module docstring), validated on construction."""
+
+  rollouts: int = 8
+  """Envs (rollouts) per condition; `num_envs` must be a multiple of it (per device)."""
+  condition_iterations: int = 4
+  """Iterations a condition lives for before a new one replaces it."""
+  noise: float = 0.02
+  """Std of the Gaussian noise on the controllers' actions (action units); it excites the
+  rollouts for the fit and sets the KL's scale."""
+  kl_step: float = 2.0
+  """The trust region: the largest mean KL per decision between a condition's new and old
+  controller (in units of `1 / (2 noise^2)` times the squared action change)."""
+  prior_strength: float = 1.0
+  """`fit_linear_dynamics`'s pseudo-samples of the pooled fit."""
+  ilqr_iterations: int = 10
+  """iLQR iterations per C-step (the fitted model is linear, so few are needed)."""
+  reference_duration: float = 1.5
+  """Seconds of the quintic reference from the start to the goal."""
+  angle_weight: float = 100.0
+  """Cost on the link angles' distance to the reference, 1/rad^2."""
+  velocity_weight: float = 1.0
+  """Cost on the link and motor velocities' distance to the reference, s^2/rad^2."""
+  motor_weight: float = 0.0
+  """Cost on the motor angles' distance to the reference (whose gravity deflection is the nominal
+  model's, wrong on `reach-payload`), 1/rad^2."""
+  control_weight: float = 1.0
+  """Cost on the action's distance to its reference (position mode: the quintic reference;
+  torque mode: the nominal gravity torque)."""
+  final_scale: float = 100.0
+  """The final state's weights are this times the running ones."""
+  actor_rollouts: int = 4
+  """Rollouts of each condition driven by the actor (plus the same noise) instead of the
+  controller, still labelled with the controller's action at the states they visit (DAgger's
+  remedy for the actor drifting off the controllers' states); the fit uses every rollout."""
+
+  def __post_init__(self):
+    for name in ("rollouts", "condition_iterations", "ilqr_iterations"):
+      validate.integer(name, getattr(self, name), low=1)
+    if self.rollouts < 2:
+      raise ValueError(f"rollouts: got {self.rollouts}, must be >= 2 (a fit needs a spread)")
+    validate.integer("actor_rollouts", self.actor_rollouts, low=0)
+    if self.actor_rollouts >= self.rollouts:
+      raise ValueError(f"actor_rollouts: got {self.actor_rollouts}, must be < rollouts "
+                       f"({self.rollouts}): the controllers need rollouts of their own")
+    for name in ("noise", "kl_step", "reference_duration", "control_weight"):
+      validate.real(name, getattr(self, name), low=0, low_open=True)
+    for name in ("prior_strength", "angle_weight", "velocity_weight", "motor_weight",
+                 "final_scale"):
+      validate.real(name, getattr(self, name), low=0)
+
+
+class Reference(NamedTuple):
+  """A condition's reference at the decisions: `x_ref [T+1, 12]`, `u_ref [T, 3]`."""
+
+  x: jax.Array
+  u: jax.Array
+
+
+@struct.dataclass
+class Conditions:
+  """The local controllers and their conditions (leading axis `[M]`, per device).
+
+  Attributes:
+    keys: `[M, 2]` reset keys (every env of a condition resets from its key).
+    controller: `[M, ...]` time-varying linear controllers over the decisions.
+    reference: `[M, ...]` each condition's cost reference.
+    eta: `[M]` trust-region weights.
+    age: `[M]` int32 iterations the condition has run.
+  """
+
+  keys: jax.Array
+  controller: ilqr.LinearController
+  reference: Reference
+  eta: jax.Array
+  age: jax.Array
+
+
+def reference(env: env_lib.SeaEnv, q0: jax.Array, goal: jax.Array, num_decisions: int,
+              action_repeat: int, duration: float) -> Reference:
+  """A condition's reference at its decisions, from its start `q0` and `goal`.
+
+  Links along a quintic to the goal (the base yaw the short way round, or the long way where
+  the short way's target lies outside position mode's reach); motors at the angles that hold
+  them against gravity (`model_based.reference_from_links`, nominal model). The action's
+  reference for decision `k` is the one for the end of its hold, step `(k + 1) action_repeat`:
+  in position mode the link angles over `POSITION_RANGE`, in torque mode the nominal gravity
+  torque over the torque limit.
+  """
+  target = q0 + env_lib.wrap_error(goal, q0)
+  reach = jnp.asarray(env_lib.POSITION_RANGE[0], target.dtype)
+  yaw = jnp.where(jnp.abs(target[0]) > reach, target[0] - 2 * jnp.pi * jnp.sign(target[0]),
+                  target[0])
+  target = target.at[0].set(yaw)
+  t = jnp.arange(num_decisions * action_repeat + 1) * env.dt
+  q = classical.quintic(q0, target, t, duration)
+  x_ref, u_torque = model_based.reference_from_links(env, q)
+  ends = jnp.arange(1, num_decisions + 1) * action_repeat
+  if env.config.action_mode == "position":
+    u_ref = q[ends] / jnp.asarray(env_lib.POSITION_RANGE, q.dtype)
+  else:
+    u_ref = u_torque[ends - 1]
+  return Reference(x=x_ref[::action_repeat], u=jnp.clip(u_ref, -1.0, 1.0))
+
+
+def initial_controller(env: env_lib.SeaEnv, ref: Reference) -> ilqr.LinearController:
+  """A new condition's controller: the classical one around its reference.
+
+  Position mode: the reference actions themselves (`K = 0`: the env's internal PD is the
+  feedback, as the classical baseline). Torque mode: Tomei's motor PD around the reference
+  (`model_based.initial_controller`), which needs one decision per control step.
+  """
+  if env.config.action_mode == "position":
+    T, m = ref.u.shape
+    return ilqr.LinearController(x_bar=ref.x, u_bar=ref.u, k=jnp.zeros_like(ref.u),
+                                 K=jnp.zeros((T, m, ref.x.shape[-1]), ref.u.dtype))
+  return model_based.initial_controller(env, ref.x, ref.u)
+
+
+def condition_cost(ref: Reference, config: GuidedConfig) -> ilqr.Cost:
+  """The task cost of a condition around its reference (see `GuidedConfig`'s weights)."""
+  w = jnp.repeat(jnp.asarray([config.angle_weight, config.motor_weight, config.velocity_weight,
+                              config.velocity_weight], ref.x.dtype), 3)
+  Q = jnp.diag(w)
+  R = config.control_weight * jnp.eye(ref.u.shape[-1], dtype=ref.u.dtype)
+  return ilqr.quadratic_cost(ref.x, ref.u, Q, R, config.final_scale * Q)
+
+
+def mean_action(controller: ilqr.LinearController, x: jax.Array, t: jax.Array) -> jax.Array:
+  """`u_bar_t + k_t + K_t (x - x_bar_t)` (unclipped), `[m]`."""
+  return controller.u_bar[t] + controller.k[t] + controller.K[t] @ (x - controller.x_bar[t])
+
+
+def with_trust_region(cost: ilqr.Cost, old: ilqr.LinearController, eta: jax.Array,
+                      noise: float) -> ilqr.Cost:
+  """`cost` plus `eta / (2 noise^2) |u - u_old(x, t)|^2`, the KL penalty toward `old`."""
+  scale = eta / (2.0 * noise**2)
+
+  def running(x, u, t):
+    du = u - mean_action(old, x, t)
+    return cost.running(x, u, t) + scale * du @ du
+
+  return ilqr.Cost(running=running, final=cost.final)
+
+
+def kl_along(new: ilqr.LinearController, old: ilqr.LinearController, noise: float) -> jax.Array:
+  """`mean_k |u_new(x_k) - u_old(x_k)|^2 / (2 noise^2)` along `new`'s nominal states: the KL
+  between the two controllers' action distributions (std `noise`), averaged over the decisions."""
+  t = jnp.arange(new.u_bar.shape[0])
+  du = jax.vmap(lambda x, k: mean_action(new, x, k) - mean_action(old, x, k))(new.x_bar[:-1], t)
+  return jnp.mean(jnp.sum(du**2, axis=-1)) / (2.0 * noise**2)
+
+
+class CStep(NamedTuple):
+  """What `c_step` returns for one condition."""
+
+  controller: ilqr.LinearController
+  eta: jax.Array  # [] the trust-region weight taken
+  kl: jax.Array  # [] its KL to the old controller
+  predicted_cost: jax.Array  # [] task cost of its nominal under the fitted model
+  model_error: jax.Array  # [] one-step prediction error of the fit on its own data, rad (q)
+
+
+def c_step(x: jax.Array, u: jax.Array, old: ilqr.LinearController, eta: jax.Array,
+           ref: Reference, config: GuidedConfig) -> CStep:
+  """One condition's new controller from its rollouts (see the module docstring).
+
+  Args:
+    x: `[R, T+1, 12]` arm states of the condition's rollouts at the decisions.
+    u: `[R, T, 3]` the actions applied (clipped, noise included).
+    old: the controller that ran them.
+    eta: `[]` the condition's last trust-region weight.
+    ref: the condition's reference.
+    config: settings.
+  """
+  model = linear_models.fit_linear_dynamics(x, u, config.prior_strength)
+  pred = linear_models.predict(model, x, u)
+  model_error = jnp.sqrt(jnp.mean((pred[..., :3] - x[:, 1:, :3])**2))
+  dynamics = linear_models.linear_dynamics_fn(model)
+  cost = condition_cost(ref, config)
+  x0 = jnp.mean(x[:, 0], axis=0)
+  limits = model_based.action_limits(x.dtype)
+  solver = ilqr.ILQRConfig(max_iterations=config.ilqr_iterations)
+  etas = jnp.clip(eta * jnp.asarray(ETA_FACTORS, x.dtype), *ETA_RANGE)
+
+  def solve(e):
+    result = ilqr.ilqr(dynamics, with_trust_region(cost, old, e, config.noise), x0, old,
+                       limits, solver)
+    c = result.controller
+    return c, kl_along(c, old, config.noise), ilqr.trajectory_cost(cost, result.x, result.u)
+
+  controllers, kls, costs = jax.vmap(solve)(etas)
+  ok = kls <= config.kl_step
+  i = jnp.where(jnp.any(ok), jnp.argmax(ok), etas.shape[0] - 1)
+  pick = lambda a: a[i]
+  return CStep(controller=jax.tree.map(pick, controllers), eta=etas[i], kl=kls[i],
+               predicted_cost=costs[i], model_error=model_error)
+
+
+def new_conditions(env: env_lib.SeaEnv, keys: jax.Array, num_decisions: int, action_repeat: int,
+                   config: GuidedConfig, age: jax.Array) -> Conditions:
+  """Conditions for reset keys `[M, 2]`: their references, initial controllers, `eta = 1`."""
+  def one(key):
+    state = env.reset(key)
+    ref = reference(env, state.info["start"], state.info["goal"], num_decisions, action_repeat,
+                    config.reference_duration)
+    return initial_controller(env, ref), ref
+
+  controller, ref = jax.vmap(one)(keys)
+  return Conditions(keys=keys, controller=controller, reference=ref,
+                    eta=jnp.ones(keys.shape[:1], jnp.float32), age=age)
+
+
+def replace_aged(env: env_lib.SeaEnv, conditions: Conditions, rng: jax.Array, num_decisions: int,
+                 action_repeat: int, config: GuidedConfig) -> Conditions:
+  """Conditions one iteration older, the ones at `condition_iterations` replaced by new ones."""
+  age = conditions.age + 1
+  fresh = new_conditions(env, jax.random.split(rng, age.shape[0]), num_decisions, action_repeat,
+                         config, jnp.zeros_like(age))
+  old = age >= config.condition_iterations
+  aged = conditions.replace(age=age)
+  return jax.tree.map(lambda f, c: jnp.where(old.reshape(old.shape + (1,) * (c.ndim - 1)), f, c),
+                      fresh, aged)
+
+
+def initial_conditions(env: env_lib.SeaEnv, rng: jax.Array, num_conditions: int,
+                       num_decisions: int, action_repeat: int,
+                       config: GuidedConfig) -> Conditions:
+  """The first conditions, their ages staggered (`m mod L`) so that they are replaced in turn."""
+  age = jnp.arange(num_conditions, dtype=jnp.int32) % config.condition_iterations
+  return new_conditions(env, jax.random.split(rng, num_conditions), num_decisions, action_repeat,
+                        config, age)
+
+
+def env_keys(conditions: Conditions, rollouts: int) -> jax.Array:
+  """`[M * rollouts, 2]` reset keys of the envs: each condition's key `rollouts` times."""
+  return jnp.repeat(conditions.keys, rollouts, axis=0)
+
+
+def actions(conditions: Conditions, x: jax.Array, k: jax.Array, rollouts: int, noise: float,
+            rng: jax.Array, actor_action: Optional[jax.Array] = None,
+            actor_rollouts: int = 0) -> tuple[jax.Array, jax.Array]:
+  """The envs' actions at decision `k`: `(applied, teacher)`, `[M * rollouts, 3]` each.
+
+  `teacher` is the condition's controller's mean action at the env's state (clipped), what the
+  actor learns to reproduce; `applied` adds the exploration noise (clipped) to it, or, in the
+  first `actor_rollouts` envs of each condition, to `actor_action` (`[M * rollouts, 3]`).
+  """
+  lower, upper = model_based.action_limits(x.dtype)
+  ctrl = jax.tree.map(lambda a: jnp.repeat(a, rollouts, axis=0), conditions.controller)
+  mean = jax.vmap(lambda c, xi: ilqr.controller_action(c, xi, k, lower, upper))(ctrl, x)
+  base = mean
+  if actor_rollouts:
+    by_actor = (jnp.arange(mean.shape[0]) % rollouts) < actor_rollouts
+    base = jnp.where(by_actor[:, None], actor_action, mean)
+  applied = jnp.clip(base + noise * jax.random.normal(rng, mean.shape, mean.dtype), lower, upper)
+  return applied, mean
+
+
+def relabel(conditions: Conditions, x: jax.Array, rollouts: int) -> jax.Array:
+  """The conditions' (new) controllers' mean actions at states their envs visited.
+
+  Args:
+    conditions: `[M]` conditions.
+    x: `[M * rollouts, T, 12]` arm states at the decisions (`T` of them).
+    rollouts: envs per condition.
+
+  Returns:
+    `[M * rollouts, T, 3]` actions, clipped to the box.
+  """
+  lower, upper = model_based.action_limits(x.dtype)
+  ctrl = jax.tree.map(lambda a: jnp.repeat(a, rollouts, axis=0), conditions.controller)
+  t = jnp.arange(x.shape[1])
+  one = lambda c, xs: jax.vmap(lambda xk, k: ilqr.controller_action(c, xk, k, lower, upper))(xs, t)
+  return jax.vmap(one)(ctrl, x)
+
+
+def improve(conditions: Conditions, x: jax.Array, u: jax.Array, rollouts: int,
+            config: GuidedConfig) -> tuple[Conditions, dict[str, jax.Array]]:
+  """The C-step of every condition from the envs' rollouts.
+
+  Args:
+    conditions: `[M]` conditions that ran.
+    x: `[M * rollouts, T+1, 12]` arm states at the decisions.
+    u: `[M * rollouts, T, 3]` applied actions.
+    rollouts: envs per condition.
+    config: settings.
+
+  Returns:
+    The conditions with their new controllers and `eta`, and metrics (means over conditions):
+    `guided_kl`, `guided_eta`, `guided_predicted_cost`, `guided_model_error`.
+  """
+  M = conditions.keys.shape[0]
+  group = lambda a: a.reshape((M, rollouts) + a.shape[1:])
+  step = jax.vmap(lambda xs, us, c, e, r: c_step(xs, us, c, e, r, config))(
+      group(x), group(u), conditions.controller, conditions.eta, conditions.reference)
+  conditions = conditions.replace(controller=step.controller, eta=step.eta)
+  metrics = {"guided_kl": jnp.mean(step.kl), "guided_eta": jnp.exp(jnp.mean(jnp.log(step.eta))),
+             "guided_predicted_cost": jnp.mean(step.predicted_cost),
+             "guided_model_error": jnp.mean(step.model_error)}
+  return conditions, metrics
