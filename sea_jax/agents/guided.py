@@ -72,6 +72,11 @@ METRICS = ("guided_kl", "guided_eta", "guided_predicted_cost", "guided_model_err
 """The C-step's metrics (`improve`), `train/<name>` in a learner's chunk metrics."""
 
 
+GUIDED_COST = model_based.PlannerConfig(motor_weight=0.0,
+                                        ilqr=ilqr.ILQRConfig(max_iterations=10))
+"""The default `GuidedConfig.cost`: the planner's weights without the motor term."""
+
+
 @dataclasses.dataclass(frozen=True)
 class GuidedConfig:
   """Settings of guided exploration (see the module docstring), validated on construction."""
@@ -88,29 +93,19 @@ class GuidedConfig:
   controller (in units of `1 / (2 noise^2)` times the squared action change)."""
   prior_strength: float = 1.0
   """`fit_linear_dynamics`'s pseudo-samples of the pooled fit."""
-  ilqr_iterations: int = 10
-  """iLQR iterations per C-step (the fitted model is linear, so few are needed)."""
-  reference_duration: float = 1.5
-  """Seconds of the quintic reference from the start to the goal."""
-  angle_weight: float = 100.0
-  """Cost on the link angles' distance to the reference, 1/rad^2."""
-  velocity_weight: float = 1.0
-  """Cost on the link and motor velocities' distance to the reference, s^2/rad^2."""
-  motor_weight: float = 0.0
-  """Cost on the motor angles' distance to the reference (whose gravity deflection is the nominal
-  model's, wrong on `reach-payload`), 1/rad^2."""
-  control_weight: float = 1.0
-  """Cost on the action's distance to its reference (position mode: the quintic reference;
-  torque mode: the nominal gravity torque)."""
-  final_scale: float = 100.0
-  """The final state's weights are this times the running ones."""
+  cost: model_based.PlannerConfig = dataclasses.field(default_factory=lambda: GUIDED_COST)
+  """The task cost around each condition's reference (its weights and the quintic's duration;
+  `motor_weight` 0: the motors' reference holds the links with the nominal model's gravity,
+  wrong on `reach-payload`) and the iLQR settings of a C-step (the fitted model is linear, so 10
+  iterations are plenty). In position mode `control_weight` is on the action's distance to the
+  quintic reference, in torque mode to the nominal gravity torque."""
   actor_rollouts: int = 4
   """Rollouts of each condition driven by the actor (plus the same noise) instead of the
   controller, still labelled with the controller's action at the states they visit (DAgger's
   remedy for the actor drifting off the controllers' states); the fit uses every rollout."""
 
   def __post_init__(self):
-    for name in ("rollouts", "condition_iterations", "ilqr_iterations"):
+    for name in ("rollouts", "condition_iterations"):
       validate.integer(name, getattr(self, name), low=1)
     if self.rollouts < 2:
       raise ValueError(f"rollouts: got {self.rollouts}, must be >= 2 (a fit needs a spread)")
@@ -118,11 +113,12 @@ class GuidedConfig:
     if self.actor_rollouts >= self.rollouts:
       raise ValueError(f"actor_rollouts: got {self.actor_rollouts}, must be < rollouts "
                        f"({self.rollouts}): the controllers need rollouts of their own")
-    for name in ("noise", "kl_step", "reference_duration", "control_weight"):
+    for name in ("noise", "kl_step"):
       validate.real(name, getattr(self, name), low=0, low_open=True)
-    for name in ("prior_strength", "angle_weight", "velocity_weight", "motor_weight",
-                 "final_scale"):
-      validate.real(name, getattr(self, name), low=0)
+    validate.real("prior_strength", self.prior_strength, low=0)
+    if not isinstance(self.cost, model_based.PlannerConfig):
+      raise ValueError(f"cost: got {type(self.cost).__name__}, expected "
+                       f"model_based.PlannerConfig")
 
 
 class Reference(NamedTuple):
@@ -193,12 +189,8 @@ def initial_controller(env: env_lib.SeaEnv, ref: Reference) -> ilqr.LinearContro
 
 
 def condition_cost(ref: Reference, config: GuidedConfig) -> ilqr.Cost:
-  """The task cost of a condition around its reference (see `GuidedConfig`'s weights)."""
-  w = jnp.repeat(jnp.asarray([config.angle_weight, config.motor_weight, config.velocity_weight,
-                              config.velocity_weight], ref.x.dtype), 3)
-  Q = jnp.diag(w)
-  R = config.control_weight * jnp.eye(ref.u.shape[-1], dtype=ref.u.dtype)
-  return ilqr.quadratic_cost(ref.x, ref.u, Q, R, config.final_scale * Q)
+  """The task cost of a condition around its reference (`config.cost`'s weights)."""
+  return model_based.tracking_cost(ref.x, ref.u, config.cost)
 
 
 def mean_action(controller: ilqr.LinearController, x: jax.Array, t: jax.Array) -> jax.Array:
@@ -255,7 +247,7 @@ def c_step(x: jax.Array, u: jax.Array, old: ilqr.LinearController, eta: jax.Arra
   cost = condition_cost(ref, config)
   x0 = jnp.mean(x[:, 0], axis=0)
   limits = model_based.action_limits(x.dtype)
-  solver = ilqr.ILQRConfig(max_iterations=config.ilqr_iterations)
+  solver = config.cost.ilqr
   etas = jnp.clip(eta * jnp.asarray(ETA_FACTORS, x.dtype), *ETA_RANGE)
 
   def solve(e):
@@ -278,7 +270,7 @@ def new_conditions(env: env_lib.SeaEnv, keys: jax.Array, num_decisions: int, act
   def one(key):
     state = env.reset(key)
     ref = reference(env, state.info["start"], state.info["goal"], num_decisions, action_repeat,
-                    config.reference_duration)
+                    config.cost.reference_duration)
     return initial_controller(env, ref), ref
 
   controller, ref = jax.vmap(one)(keys)

@@ -158,11 +158,17 @@ def reach_problem(env: env_lib.SeaEnv, q_ref: jax.Array,
     `(cost, x_ref [T+1, 12], u_ref [T, 3])`.
   """
   x_ref, u_ref = reference_from_links(env, q_ref)
+  return tracking_cost(x_ref, u_ref, config), x_ref, u_ref
+
+
+def tracking_cost(x_ref: jax.Array, u_ref: jax.Array, config: PlannerConfig) -> ilqr.Cost:
+  """`ilqr.quadratic_cost` around `x_ref [T+1, 12]`, `u_ref [T, 3]` with `config`'s diagonal
+  weights (see `PlannerConfig`)."""
   w = jnp.repeat(jnp.asarray([config.angle_weight, config.motor_weight, config.velocity_weight,
                               config.velocity_weight], x_ref.dtype), 3)
   Q = jnp.diag(w)
-  R = config.control_weight * jnp.eye(3, dtype=x_ref.dtype)
-  return ilqr.quadratic_cost(x_ref, u_ref, Q, R, config.final_scale * Q), x_ref, u_ref
+  R = config.control_weight * jnp.eye(u_ref.shape[-1], dtype=x_ref.dtype)
+  return ilqr.quadratic_cost(x_ref, u_ref, Q, R, config.final_scale * Q)
 
 
 def make_planner(env: env_lib.SeaEnv, config: Optional[PlannerConfig] = None,
