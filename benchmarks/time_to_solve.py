@@ -99,8 +99,8 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   mode, PPO holds each torque for 5 control steps instead of 20 (SAC's default target entropy
   follows the action mode by itself, `sac.default_target_entropy`). DDPG and TD3: the DDPG
   module's `SEA_SETTINGS`; `ddpg_guided` and `td3_guided` its `GUIDED_SETTINGS` (guided
-  exploration, `sea_jax.agents.guided`). The learning-from-demonstration rows (`sea_jax.agents.demo_dpg`, in
-  position mode, their policy acting in `demo_dpg.policy_env(config, env, params)`): `demo_dpg`
+  exploration, `sea_jax.agents.guided`). The learning-from-demonstration rows
+  (`sea_jax.agents.demo_dpg`, in position mode, their policy acting in `demo_dpg.policy_env(config, env, params)`): `demo_dpg`
   its defaults (deep), `demo_dpg_linear` the linear variant, `demo_dpg_no_demo_phase` without
   the critic's demonstration phase, `demo_dpg_learn_dmp` with DMP updates, and `dmp` the DMP
   alone (the actor never moves, so every evaluation is the DMP's).
@@ -157,7 +157,8 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 def agent_module(agent: str):
   import importlib
   name = {"ppo": "ppo", "ppo_brax": "ppo", "sac": "sac", "ddpg": "ddpg", "td3": "ddpg",
-          "ddpg_guided": "ddpg", "td3_guided": "ddpg", "dmp": "demo_dpg"}.get(agent, "demo_dpg" if agent.startswith("demo_dpg") else None)
+          "ddpg_guided": "ddpg", "td3_guided": "ddpg", "dmp": "demo_dpg"}.get(
+              agent, "demo_dpg" if agent.startswith("demo_dpg") else None)
   return importlib.import_module(f"sea_jax.agents.{name}")
 
 

@@ -499,14 +499,18 @@ def step_envs(env: Env, episode_length: int, action_repeat: int, env_state: EnvS
       discount=1.0 - terminated.astype(jnp.float32), next_obs=nstate.obs)
 
   def reset(nstate):
-    fresh = jax.vmap(env.reset)(jax.random.split(rng, done.shape[0]))
-    # Cast to the step's dtypes: a reset may build e.g. weakly typed zeros.
-    fresh = jax.tree.map(lambda f, s: f.astype(s.dtype), fresh, nstate)
+    fresh = cast_like(jax.vmap(env.reset)(jax.random.split(rng, done.shape[0])), nstate)
     return jax.tree.map(lambda f, s: jnp.where(_expand(done, s), f, s), fresh, nstate)
 
   next_state = jax.lax.cond(jnp.any(done), reset, lambda s: s, nstate)
   return EnvStep(env_state=next_state, transition=transition, metrics=out.metrics, done=done,
                  truncated=truncated)
+
+
+def cast_like(fresh: EnvState, like: EnvState) -> EnvState:
+  """`fresh` (e.g. reset states) cast to the dtypes of `like` (the stepped ones): a reset may
+  build weakly typed zeros, and a scan's carry must keep its types."""
+  return jax.tree.map(lambda f, s: f.astype(s.dtype), fresh, like)
 
 
 def _expand(mask: jax.Array, like: jax.Array) -> jax.Array:
@@ -743,8 +747,9 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
       ts = ts.replace(replay=ts.replay._replace(data=data))
     conditions = guided_lib.replace_aged(env, conditions, base.device_rng(k_new), num_decisions,
                                          config.action_repeat, config.guided)
-    env_state = jax.vmap(env.reset)(guided_lib.env_keys(conditions, config.guided.rollouts))
-    env_state = jax.tree.map(lambda f, s: f.astype(s.dtype), env_state, ts.env_state)
+    env_state = cast_like(
+        jax.vmap(env.reset)(guided_lib.env_keys(conditions, config.guided.rollouts)),
+        ts.env_state)
     ts = ts.replace(conditions=conditions, env_state=env_state, rng=rng)
     return ts, {**m, **{k: jnp.broadcast_to(v, (num_decisions,)) for k, v in c_metrics.items()}}
 

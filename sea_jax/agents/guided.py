@@ -314,8 +314,12 @@ def actions(conditions: Conditions, x: jax.Array, k: jax.Array, rollouts: int, n
   first `actor_rollouts` envs of each condition, to `actor_action` (`[M * rollouts, 3]`).
   """
   lower, upper = model_based.action_limits(x.dtype)
-  ctrl = jax.tree.map(lambda a: jnp.repeat(a, rollouts, axis=0), conditions.controller)
-  mean = jax.vmap(lambda c, xi: ilqr.controller_action(c, xi, k, lower, upper))(ctrl, x)
+  M = conditions.keys.shape[0]
+  # Each condition's controller is applied to its own envs' states (no per-env copy of it).
+  per_condition = lambda c, xs: jax.vmap(
+      lambda xi: ilqr.controller_action(c, xi, k, lower, upper))(xs)
+  mean = jax.vmap(per_condition)(conditions.controller,
+                                 x.reshape((M, rollouts) + x.shape[1:])).reshape(x.shape[:1] + (-1,))
   base = mean
   if actor_rollouts:
     by_actor = (jnp.arange(mean.shape[0]) % rollouts) < actor_rollouts
@@ -336,10 +340,13 @@ def relabel(conditions: Conditions, x: jax.Array, rollouts: int) -> jax.Array:
     `[M * rollouts, T, 3]` actions, clipped to the box.
   """
   lower, upper = model_based.action_limits(x.dtype)
-  ctrl = jax.tree.map(lambda a: jnp.repeat(a, rollouts, axis=0), conditions.controller)
+  M = conditions.keys.shape[0]
   t = jnp.arange(x.shape[1])
   one = lambda c, xs: jax.vmap(lambda xk, k: ilqr.controller_action(c, xk, k, lower, upper))(xs, t)
-  return jax.vmap(one)(ctrl, x)
+  per_condition = lambda c, xs: jax.vmap(lambda xi: one(c, xi))(xs)
+  labels = jax.vmap(per_condition)(conditions.controller,
+                                   x.reshape((M, rollouts) + x.shape[1:]))
+  return labels.reshape(x.shape[:2] + labels.shape[-1:])
 
 
 def improve(conditions: Conditions, x: jax.Array, u: jax.Array, rollouts: int,
