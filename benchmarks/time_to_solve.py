@@ -66,8 +66,8 @@ from typing import Any, Optional
 AGENTS = ("ppo", "sac", "ddpg", "td3")
 OPTIONAL_AGENTS = ("ppo_brax", "dmp", "demo_dpg", "demo_dpg_linear", "demo_dpg_no_demo_phase",
                    "demo_dpg_learn_dmp", "ddpg_guided", "td3_guided")
-TASKS = ("seed", "reach", "reach-payload")
-DEFAULT_TASKS = ("seed", "reach")  # reach-payload (TASK_SPEC v2) on request: --tasks reach-payload
+TASKS = ("seed", "reach", "reach-payload", "insert")
+DEFAULT_TASKS = ("seed", "reach")  # TASK_SPEC v2's tasks on request: --tasks reach-payload,insert
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 # --------------------------------------------------------------------------------------------
@@ -75,19 +75,25 @@ RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 # --------------------------------------------------------------------------------------------
 
 
-ACTION_MODES = {"seed": "torque", "reach": "position", "reach-payload": "position"}
+ACTION_MODES = {"seed": "torque", "reach": "position", "reach-payload": "position",
+                "insert": "position"}
 """The learners' action mode per task. `seed` (the source paper's task) in torque mode: in
 position mode its goal, the zero pose, is the reference an untrained policy already outputs, so it
 would measure nothing. `reach` in position mode (the env's default). The classical controller
-always drives position mode (it is a reference generator for the env's internal PD)."""
+always drives position mode (it is a reference generator for the env's internal PD). `insert`
+(contacts) in position mode: its baselines and demonstration act through the internal position
+controller."""
 
 
 def env_config(agent: str, task: str, backend: str):
   """The env of a run: TASK_SPEC's task in the action mode of `ACTION_MODES` (position mode for
-  the classical controller)."""
+  the classical controller), on `backend`; a task with contacts (`insert`) always on MJX (the
+  fused backend refuses contacts)."""
   from sea_jax.envs import env as env_lib
   demo = agent == "dmp" or agent.startswith("demo_dpg")  # the DMP drives the position mode
   mode = "position" if agent == "classical" or demo else ACTION_MODES[task]
+  if task in env_lib.CONTACT_TASKS:
+    backend = "mjx"
   return env_lib.EnvConfig(task=task, action_mode=mode, backend=backend)
 
 
@@ -206,7 +212,7 @@ def worker(args: argparse.Namespace) -> None:
             device=str(jax.devices()[0].device_kind), num_devices=jax.device_count())
 
   task_env = make.make_env(env_config(args.agent, args.task, args.backend))
-  curve.set(backend=args.backend)
+  curve.set(backend=task_env.config.backend)
   if args.agent == "classical":
     return _classical(curve, task_env)
 
@@ -220,10 +226,17 @@ def worker(args: argparse.Namespace) -> None:
   timed_training(curve, args, module, config, train_env, task_env)
 
 
+CONTACT_KEYS = ("peak_contact_force_median", "peak_contact_force_max")
+"""Evaluation figures of a task with contacts (`insert`): the episodes' peak contact normal force
+on the sphere, N (median and max over the 256 episodes)."""
+
+
 def score(metrics) -> dict[str, float]:
-  """A curve's point from TASK_SPEC's evaluation metrics (`loop.evaluation_metrics`)."""
+  """A curve's point from TASK_SPEC's evaluation metrics (`loop.evaluation_metrics`), with the
+  contact forces where the task has them."""
   keys = ("success_rate", "final_error_median", "final_error_p90", "final_speed_median",
           "return_mean", "action_saturation")
+  keys += tuple(k for k in CONTACT_KEYS if f"eval/{k}" in metrics)
   return {k: float(metrics[f"eval/{k}"]) for k in keys}
 
 
@@ -400,6 +413,8 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
       "compile_chunk_s": run.get("compile_chunk_s"),
       "mjx_check_success_rate": (run.get("mjx_check") or {}).get("success_rate"),
       "evaluations": len(points),
+      # The solving (or last) evaluation's contact forces, on a task with contacts.
+      **{k: at.get(k) if at else None for k in CONTACT_KEYS},
       "status": run.get("status", "ok"),
   }
 
@@ -427,7 +442,8 @@ def aggregate(rows: list[dict[str, Any]], extra_keys: tuple[str, ...] = ()
     row["time_to_solve_s_range"] = [times[0], times[-1]] if solved and len(solved) == n else (
         [times[0], None] if solved else None)
     for key in ("env_steps", "episodes", "best_success_rate", "final_error_median",
-                "compile_chunk_s", "mjx_check_success_rate", "evaluations") + extra_keys:
+                "compile_chunk_s", "mjx_check_success_rate", "evaluations") + CONTACT_KEYS + (
+                    extra_keys):
       values = [r[key] for r in group if r.get(key) is not None]
       row[key] = float(np.median(values)) if values else None
       row[f"{key}_range"] = [min(values), max(values)] if values else None
@@ -561,6 +577,9 @@ def main(argv: Optional[list[str]] = None) -> int:
   parser.add_argument("--profile", action="store_true",
                       help="after each run (outside its timing), time one more chunk piece by "
                            "piece (sea_jax.agents.profiling) and print a breakdown table")
+  parser.add_argument("--parallel", type=int, default=1,
+                      help="runs at a time; with more than one, each run is pinned to its own "
+                           "CPU core (the table's times are then one core's)")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                       help="override a field of the agents' configs (repeatable), e.g. "
                            "--set num_envs=256 --set 'hidden_sizes=(64, 64)'")
@@ -579,6 +598,9 @@ def main(argv: Optional[list[str]] = None) -> int:
   agents = parse_list(parser, "--agents", args.agents, AGENTS + OPTIONAL_AGENTS)
   tasks = parse_list(parser, "--tasks", args.tasks, TASKS)
   seeds = parse_seeds(parser, args.seeds)
+  if not 1 <= args.parallel <= len(os.sched_getaffinity(0)):
+    parser.error(f"--parallel: got {args.parallel}, must be 1 to the "
+                 f"{len(os.sched_getaffinity(0))} core(s) this process may use")
   try:  # checked here, before any run starts
     overrides = parse_overrides(args.set)
     if "seed" in overrides:
@@ -615,23 +637,31 @@ def main(argv: Optional[list[str]] = None) -> int:
   # Nor does the DMP alone (its actor never moves: every seed evaluates the same DMP).
   jobs += [(a, t, None if a == "dmp" else seed) for a in agents for t in tasks
            for seed in (seeds[:1] if a == "dmp" else seeds)]
-  for agent, task, seed in jobs:
+
+  def one(job, cpus):
+    agent, task, seed = job
     load = _load()
     print(f"[{time.strftime('%H:%M:%S')}] {agent} on {task}"
-          f"{'' if seed is None else f', seed {seed}'} (load {load}) ...", flush=True)
+          f"{'' if seed is None else f', seed {seed}'} (load {load}"
+          f"{'' if cpus is None else f', core {sorted(cpus)}'}) ...", flush=True)
     run_overrides = {} if agent == "classical" else {
         **overrides, **({} if seed is None else {"seed": seed})}
     run = run_one(agent, task, args.cap, args.eval_interval, args.backend,
-                  work / f"{agent}_{task}_{seed}.json", run_overrides, args.profile)
+                  work / f"{agent}_{task}_{seed}.json", run_overrides, args.profile, cpus=cpus)
     run["seed"] = seed
     run["load_before"], run["load_after"] = load, _load()
     run["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
     run["overrides"] = run_overrides
-    runs.append(run)
+    run["cpus"] = None if cpus is None else sorted(cpus)
     row = summarize(run)
-    print(f"  solved={row['solved']} time={row['time_to_solve_s']} "
-          f"best={row['best_success_rate']} status={row['status']}", flush=True)
+    print(f"  {agent} on {task}, seed {seed}: solved={row['solved']} "
+          f"time={row['time_to_solve_s']} best={row['best_success_rate']} "
+          f"status={row['status']}", flush=True)
+    return run
+
+  runs = run_pinned(jobs, args.parallel, one)
   machine["load_at_end"] = _load()
+  machine["parallel"] = args.parallel
 
   if earlier is not None:  # a merged (agent, task) replaces all of its earlier seeds
     new = {(r["agent"], r["task"]) for r in runs}
@@ -663,27 +693,35 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 def print_table(rows: list[dict[str, Any]], cap: float, machine: dict[str, Any]) -> None:
   """The aggregated rows (`aggregate`): each figure's median over the seeds and, where there
-  are several, its range in brackets."""
+  are several, its range in brackets; on a task with contacts also the solving (or last)
+  evaluation's peak contact force, median and max over its episodes."""
   def fmt(r, key, spec, width):
     return format_range(r, key, spec).rjust(width)
 
-  print(f"\nTime to solve (cap {cap:.0f} s; {machine['cpu_count']} CPU cores; load "
+  contact = any(r.get(CONTACT_KEYS[0]) is not None for r in rows)
+  parallel = machine.get("parallel", 1)
+  pinned = f", {parallel} runs at a time, one core each" if parallel > 1 else ""
+  print(f"\nTime to solve (cap {cap:.0f} s; {machine['cpu_count']} CPU cores{pinned}; load "
         f"{machine['load_at_start']} -> {machine['load_at_end']}); medians over the seeds "
         "[range]")
+  force_head = f" {'peak force N':>19} {'max N':>17}" if contact else ""
   head = (f"{'agent':<22} {'task':<13} {'solved':>6} {'time s':>17} {'env steps':>25} "
           f"{'episodes':>17} "
-          f"{'best succ':>19} {'err med':>21} {'compile s':>15} {'mjx succ':>8}  status")
+          f"{'best succ':>19} {'err med':>21} {'compile s':>15} {'mjx succ':>8}{force_head}"
+          "  status")
   print(head)
   print("-" * len(head))
   for r in rows:
     n = len(r.get("seeds") or [None])
+    mjx = r["mjx_check_success_rate"]
+    force = (f" {fmt(r, CONTACT_KEYS[0], '.1f', 19)} {fmt(r, CONTACT_KEYS[1], '.1f', 17)}"
+             if contact else "")
     print(f"{r['agent']:<22} {r['task']:<13} {r['solved_seeds']:>4}/{n} "
           f"{fmt(r, 'time_to_solve_s', '.1f', 17)} {fmt(r, 'env_steps', ',.0f', 25)} "
           f"{fmt(r, 'episodes', ',.0f', 17)} "
           f"{fmt(r, 'best_success_rate', '.3f', 19)} {fmt(r, 'final_error_median', '.4f', 21)} "
           f"{fmt(r, 'compile_chunk_s', '.1f', 15)} "
-          f"{format(r['mjx_check_success_rate'], '.3f') if r['mjx_check_success_rate'] is not None else '-':>8}  "
-          f"{r['status']}")
+          f"{format(mjx, '.3f') if mjx is not None else '-':>8}{force}  {r['status']}")
 
 
 if __name__ == "__main__":

@@ -76,7 +76,8 @@ def test_summary_row_is_the_first_solving_evaluation(tts):
 
 def test_merge_replaces_only_the_rerun_rows(tts, tmp_path, monkeypatch):
   def fake_run(success):
-    def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile):
+    def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
+              cpus=None):
       return {"agent": agent, "task": task, "status": "ok", "curve": [dict(
           wall_s=10.0, env_steps=1, success_rate=success, final_error_median=0.01)]}
     return run_one
@@ -103,7 +104,8 @@ def test_seeds_run_one_process_each_and_the_row_is_their_median_and_range(tts, t
   times = {0: 30.0, 1: 50.0, 2: None}  # seed 2 never solves
   seen = []
 
-  def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile):
+  def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
+              cpus=None):
     seen.append((agent, overrides.get("seed")))
     t = times[overrides["seed"]] if agent != "classical" else 1.0
     curve = [dict(wall_s=t or 60.0, env_steps=int(10 * (t or 60)), success_rate=0.95 if t else
@@ -150,7 +152,8 @@ def test_profile_asks_each_run_for_its_breakdown_and_prints_the_table(tts, tmp_p
                "seconds": {"env": 0.7, "policy": 0.05, "update": 0.1, "replay": 0.05,
                            "other": 0.1, "host": 0.1, "evaluation": 0.5}}
 
-  def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile):
+  def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
+              cpus=None):
     asked.append(profile)
     return {"agent": agent, "task": task, "status": "ok", "breakdown": breakdown, "curve": [
         dict(wall_s=10.0, env_steps=1, success_rate=1.0, final_error_median=0.01)]}
@@ -193,3 +196,47 @@ def test_xla_flags_runs_each_flag_set_in_its_own_process_and_reports_failures(tm
   assert rows[1]["error"] == ["F0000 Unknown flag: --bogus"]
   table = capsys.readouterr().out
   assert "(defaults)" in table and "failed" in table
+
+
+def test_insert_runs_on_mjx_and_its_rows_carry_the_peak_contact_force(tts, tmp_path, monkeypatch,
+                                                                      capsys):
+  # The contact task always runs on MJX (the fused backend refuses contacts), in position mode.
+  config = tts.env_config("ppo", "insert", "fused")
+  assert (config.task, config.backend, config.action_mode) == ("insert", "mjx", "position")
+  assert tts.env_config("ppo", "reach", "fused").backend == "fused"
+  # A contact task's evaluation adds its forces to the curve's point; the others do not.
+  metrics = {f"eval/{k}": 1.0 for k in ("success_rate", "final_error_median", "final_error_p90",
+                                         "final_speed_median", "return_mean",
+                                         "action_saturation")}
+  assert set(tts.score(metrics)).isdisjoint(tts.CONTACT_KEYS)
+  point = tts.score({**metrics, "eval/peak_contact_force_median": 12.0,
+                     "eval/peak_contact_force_max": 30.0})
+  assert (point["peak_contact_force_median"], point["peak_contact_force_max"]) == (12.0, 30.0)
+  # Two runs at a time, each pinned to its own core; the row's force is the last evaluation's.
+  seen = []
+
+  def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
+              cpus=None):
+    seen.append((overrides["seed"], frozenset(cpus)))
+    curve = [dict(wall_s=w, env_steps=100 * w, success_rate=0.1 * w,
+                  final_error_median=0.05, peak_contact_force_median=10.0 + w + overrides["seed"],
+                  peak_contact_force_max=40.0 + w) for w in (1, 2)]
+    return {"agent": agent, "task": task, "status": "ok", "curve": curve}
+
+  monkeypatch.setattr(tts, "run_one", run_one)
+  out = tmp_path / "insert.json"
+  assert tts.main(["--agents", "ppo", "--tasks", "insert", "--no-classical", "--parallel", "2",
+                   "--out", str(out)]) == 0
+  assert sorted(s for s, _ in seen) == [0, 1, 2]
+  assert all(len(c) == 1 for _, c in seen) and len({c for _, c in seen}) == 2
+  import json
+  (row,) = json.loads(out.read_text())["rows"]
+  assert row["peak_contact_force_median"] == 13.0  # median of 12, 13, 14 (the last points)
+  assert row["peak_contact_force_median_range"] == [12.0, 14.0]
+  assert row["peak_contact_force_max"] == 42.0
+  assert "peak force N" in capsys.readouterr().out
+  # A --parallel beyond the cores this process may use is refused before any run.
+  seen.clear()
+  with pytest.raises(SystemExit) as e:
+    tts.main(["--agents", "ppo", "--tasks", "insert", "--parallel", "99", "--out", str(out)])
+  assert e.value.code == 2 and seen == []

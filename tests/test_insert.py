@@ -2,6 +2,8 @@
 
 import hashlib
 
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -305,6 +307,32 @@ def test_shipped_demonstration(env):
   tip = np.asarray(env.tip_position(jnp.asarray(demo.q[-1])))
   np.testing.assert_allclose(tip[:2], env.config.insert.fixture.hole_xy, atol=0.006)
   assert tip[2] < 0.5 - 0.03
+
+
+def test_the_demonstration_learner_wraps_insert_in_its_own_demonstrations_dmp(env):
+  from sea_jax.agents import demo_dpg
+  from sea_jax.envs import demonstration
+
+  config = demo_dpg.DemoDPGConfig()
+  wrapped = demo_dpg.policy_env(config, env)
+  # The DMP is insert's demonstration's (the descent from the start), not reach's.
+  demo = insert.load_demonstration()
+  np.testing.assert_allclose(wrapped.params.q0, demo.q[0], atol=1e-6)
+  np.testing.assert_allclose(wrapped.params.g, demo.q[-1], atol=1e-6)
+  assert demonstration.default_path("insert") == pathlib.Path(insert.demo_path())
+  assert demonstration.default_path("reach") == demonstration.DEMO_PATH
+  # SeaEnv's 22 entries, the wrapper's 19 at 22:41 (the DMP's action at NOMINAL), then the
+  # task's own (the tip position) at 41:.
+  key = jax.random.PRNGKey(0)
+  own, state = jax.jit(env.reset)(key), jax.jit(wrapped.reset)(key)
+  assert wrapped.observation_size == 44 == state.obs.shape[-1]
+  np.testing.assert_array_equal(state.obs[:22], own.obs[:22])
+  np.testing.assert_array_equal(state.obs[41:], own.obs[22:])
+  q_ref = np.asarray(state.obs[29:32])
+  np.testing.assert_allclose(q_ref, env.start_q, atol=1e-5)  # the DMP starts at the start
+  np.testing.assert_allclose(
+      demonstration.nominal_action(wrapped.params, state.obs, env.dt),
+      state.obs[demonstration.NOMINAL], atol=1e-6)
 
 
 def test_step_records_contact_forces_and_is_stable(env):

@@ -135,3 +135,18 @@ def test_ctrl_c_inside_a_running_chunk_leaves_the_loop_at_once():
   jax.block_until_ready(chunk(trainer.init(None)))
   chunk_s = time.monotonic() - t0
   assert left - 0.3 < 0.5 and left < 0.7 * chunk_s, (left, chunk_s)
+
+
+def test_evaluation_metrics_report_contact_forces_only_where_the_task_has_them():
+  import jax.numpy as jnp
+  from sea_jax.envs import evaluation
+  e = jnp.arange(4, dtype=jnp.float32)
+  result = evaluation.EvalResult(success=e > 1, final_error=e, final_speed=e, episode_return=e,
+                                 peak_torque=e, blowups=0 * e, action_saturation=0 * e)
+  metrics = loop.evaluation_metrics(result)
+  assert float(metrics["eval/success_rate"]) == 0.5
+  assert not any("contact" in k for k in metrics)
+  forces = jnp.asarray([10.0, 20.0, 30.0, 120.0])
+  metrics = loop.evaluation_metrics(result._replace(peak_contact_force=forces))
+  assert float(metrics["eval/peak_contact_force_median"]) == 25.0
+  assert float(metrics["eval/peak_contact_force_max"]) == 120.0

@@ -117,8 +117,9 @@ class DemoDPGConfig(base.OffPolicyConfig):
   spring torque, sin q, cos q, phase, 1; `[17]`) or 'obs' (the observation and 1). Any env that
   is not a SeaEnv needs 'obs'."""
   demo: Optional[str] = None
-  """Demonstration file (.npz or .csv, `dmp.load_demo`'s format); None: the shipped one
-  (`sea_jax.envs.demonstration.DEMO_PATH`)."""
+  """Demonstration file (.npz or .csv, `dmp.load_demo`'s format); None: the one shipped for the
+  env's task (`sea_jax.envs.demonstration.default_path`: `insert`'s scripted descent on `insert`,
+  the classical controller's `reach` episode on the other tasks)."""
   k_c: float = 0.0
   """Phase-stopping coupling of the DMP, `tau_eff = tau (1 + k_c |q - q_ref|^2)`, 1/rad^2."""
   learn_dmp: bool = False
@@ -321,13 +322,14 @@ def _state_specs() -> TrainState:
       grad_steps=rep)
 
 
-def load_dmp(config: DemoDPGConfig) -> dmp.DMPParams:
-  """The DMP of `config.demo` (or the shipped demonstration), fitted on the host.
+def load_dmp(config: DemoDPGConfig, task: Optional[str] = None) -> dmp.DMPParams:
+  """The DMP of `config.demo` (or the demonstration shipped for `task`:
+  `demonstration.default_path`), fitted on the host.
 
   Raises:
     ValueError: one line, naming the file, for a missing or bad demonstration.
   """
-  return demonstration.fit(demonstration.load(config.demo))
+  return demonstration.fit(demonstration.load(config.demo, task))
 
 
 def policy_env(config: DemoDPGConfig, env: Env, params: Optional[PolicyParams] = None,
@@ -344,7 +346,7 @@ def policy_env(config: DemoDPGConfig, env: Env, params: Optional[PolicyParams] =
   """
   if not isinstance(env, env_lib.SeaEnv):
     return env
-  fitted = load_dmp(config) if base_dmp is None else base_dmp
+  fitted = load_dmp(config, env.config.task) if base_dmp is None else base_dmp
   offset = None
   if params is not None and config.learn_dmp:
     fitted = fitted.replace(weights=jnp.asarray(params.actor["dmp_weights"]))
@@ -400,7 +402,7 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
   base.check_stepping(config, layout, capacity)
   episode_length = layout.episode_length
 
-  base_dmp = load_dmp(config) if sea else None
+  base_dmp = load_dmp(config, env.config.task) if sea else None
   train_env = policy_env(config, env, base_dmp=base_dmp)
   obs_size, action_size = train_env.observation_size, env.action_size
   dt = float(env.dt) if sea else 0.0

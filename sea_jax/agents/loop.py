@@ -109,10 +109,15 @@ def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
   `eval/episode_final_error` repeat the mean success and final error under the names of
   Brax's evaluator, which every `Trainer.evaluate` reports. `eval/episodes` is the number of
   episodes (TASK_SPEC: 256); `eval/action_saturation` the fraction of action components at the
-  limit (`evaluation.SATURATED`), over every step of every episode.
+  limit (`evaluation.SATURATED`), over every step of every episode. On a task with contacts
+  (`insert`) also `eval/peak_contact_force_median` and `eval/peak_contact_force_max`: the
+  episodes' largest contact normal force on the sphere, N.
   """
   success = result.success.astype(jnp.float32)
-  return {
+  contact = {} if result.peak_contact_force is None else {
+      "eval/peak_contact_force_median": jnp.median(result.peak_contact_force),
+      "eval/peak_contact_force_max": jnp.max(result.peak_contact_force)}
+  return {**contact,
       "eval/success_rate": jnp.mean(success),
       "eval/episode_success": jnp.mean(success),
       "eval/final_error_median": jnp.median(result.final_error),

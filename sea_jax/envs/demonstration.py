@@ -16,7 +16,9 @@ evaluation see it: every reset retargets the DMP to the episode (`q0` = the star
 reached the short way round in the base yaw) and starts it (phase 1, at rest); every step
 advances it by one control step, with the phase-stopping coupling
 `tau_eff = tau (1 + k_c |wrap(q - q_ref)|^2)` (Karlsson et al. 2017, `dmp.reference`) when
-`k_c > 0`. Its observation is the env's (`[22]`) followed by (`EXTRA_OBS`, `[19]` more):
+`k_c > 0`. Its observation is `SeaEnv`'s 22 entries (`env.OBS_SIZE`), then the wrapper's
+(`EXTRA_OBS`, `[19]` more), then any entries a task adds beyond `SeaEnv`'s (`insert`: the tip
+position and the optional wrist force, at `41:`), so that the slices below hold for every task:
 
 | slice | quantity                                                                      |
 |-------|-------------------------------------------------------------------------------|
@@ -49,6 +51,7 @@ from brax.envs.base import State, Wrapper
 from sea_jax.control import dmp
 from sea_jax.envs import baselines
 from sea_jax.envs import env as env_lib
+from sea_jax.envs import insert
 
 DEMO_PATH = pathlib.Path(__file__).resolve().parent / "data" / "reach_demo.npz"
 """The demonstration the package ships (`regenerate` writes it)."""
@@ -62,8 +65,8 @@ DMP_CONFIG = dmp.DMPConfig(scaled=True)
 episode's `g - q0` relative to the demonstration's, so that one demonstration retargets."""
 EXTRA_OBS = 19
 """Entries the wrapper appends to the env's observation."""
-NOMINAL = slice(22, 25)
-"""Observation slice of the DMP's action for the step."""
+NOMINAL = slice(env_lib.OBS_SIZE, env_lib.OBS_SIZE + 3)
+"""Observation slice of the DMP's action for the step (22:25, on every task)."""
 
 
 def record_demo(start=DEMO_START, goal=DEMO_GOAL,
@@ -119,14 +122,23 @@ def regenerate(path: str | os.PathLike = DEMO_PATH) -> pathlib.Path:
   return path
 
 
-def load(path: str | os.PathLike | None = None) -> dmp.Demonstration:
-  """Reads a demonstration (`.npz` or `.csv`, as `dmp.load_demo`) for this arm; None: the shipped.
+def default_path(task: str | None = None) -> pathlib.Path:
+  """The shipped demonstration of `task`: `insert`'s scripted descent into the nominal hole
+  (`insert.demo_path()`) for `insert`, else `DEMO_PATH` (the classical controller on `reach`)."""
+  if task == "insert":
+    return pathlib.Path(insert.demo_path())
+  return DEMO_PATH
+
+
+def load(path: str | os.PathLike | None = None, task: str | None = None) -> dmp.Demonstration:
+  """Reads a demonstration (`.npz` or `.csv`, as `dmp.load_demo`) for this arm; None: the one
+  shipped for `task` (`default_path`).
 
   Raises:
     ValueError: one line naming the file and the reason: missing, unreadable, a bad
       demonstration (see `dmp.check_demo`), not 3 joints, or shorter than 10 samples.
   """
-  path = DEMO_PATH if path is None else pathlib.Path(path)
+  path = default_path(task) if path is None else pathlib.Path(path)
   if not path.is_file():
     raise ValueError(f"demo: {os.fspath(path)!r} is not a file")
   try:
@@ -250,7 +262,8 @@ class DMPWrapper(Wrapper):
     extra = jnp.concatenate([
         to_action(nxt.q), error, ds.x[None], ds.q, env_lib.VELOCITY_SCALE * ds.qd,
         info["dmp_q0"], info["dmp_g"]])
-    obs = jnp.concatenate([state.obs[..., :self.env.observation_size], extra])
+    own = state.obs[..., :self.env.observation_size]  # SeaEnv's entries, then the task's own
+    obs = jnp.concatenate([own[..., :env_lib.OBS_SIZE], extra, own[..., env_lib.OBS_SIZE:]])
     return state.replace(obs=jnp.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0))
 
   def reset(self, rng: jax.Array) -> State:
