@@ -5,7 +5,8 @@ exploration: `guided`, GPS's local controllers), `demo_dpg` (learning from one d
 `paper` (the source paper's training setup). Shared: `base` (the
 run settings every agent config has, and the builder of its `Trainer`), `loop` (the `Trainer`
 contract and the host training loop), `parallel` (the device mesh over devices and
-processes), `networks`, `replay` (the on-device ring buffer).
+processes), `population` (many seeds of one agent in one `vmap`ped program), `networks`,
+`replay` (the on-device ring buffer).
 
 Import the modules, e.g. `from sea_jax.agents import ddpg`; nothing heavy is imported here.
 """

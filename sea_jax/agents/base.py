@@ -38,6 +38,7 @@ from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import Env
 from brax.envs.base import State as EnvState
 from jax.sharding import Mesh
@@ -434,7 +435,9 @@ def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Train
     return parallel.to_host(agent.policy_params(state))
 
   def env_steps(state) -> int:
-    return int(parallel.to_host(agent.steps(state))) * agent.env_steps_per_step
+    # A population's state (`sea_jax.agents.population`) has one counter per member, all equal.
+    steps = np.asarray(parallel.to_host(agent.steps(state)))
+    return int(steps.reshape(-1)[0]) * agent.env_steps_per_step
 
   return loop.Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=agent.make_policy,
                       policy_params=policy_params, evaluate_params=evaluate_params,

@@ -123,15 +123,21 @@ class TrainOptions:
   """After training (or --max-chunks), time one more chunk piece by piece with the JAX
   profiler (env stepping, policy, gradient updates, replay, host transfers, evaluation, compile):
   prints the table and writes RUN_DIR/profile.json; the run's state is not advanced."""
+  seeds: Optional[int] = None
+  """Train a population of this many runs in one compiled program (sea_jax.agents.population),
+  from the seeds --<algo>.seed, +1, ...: metrics.jsonl has each member's (member/<i>/...) and
+  the median under the plain names; the run stops at --<algo>.stop-success-rate when the median
+  member reaches it; eval and render take the best member (or --member I). None: one run."""
 
   def __post_init__(self):
     _check_ints(self, (("checkpoint_every", 1), ("eval_episodes", 1), ("max_chunks", 1),
-                       ("keep_checkpoints", 1), ("checkpoint", 0)))
+                       ("keep_checkpoints", 1), ("checkpoint", 0), ("seeds", 1)))
 
   def run_options(self) -> dict[str, Any]:
     """The options stored in the run's config (the others belong to one session only)."""
     return {"checkpoint_every": self.checkpoint_every, "keep_checkpoints": self.keep_checkpoints,
-            "eval_episodes": self.eval_episodes, "tensorboard": self.tensorboard}
+            "eval_episodes": self.eval_episodes, "tensorboard": self.tensorboard,
+            "seeds": self.seeds}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,9 +157,12 @@ class EvalArgs:
   """Which evaluation episode to plot over time."""
   out: Optional[str] = None
   """Directory for summary.json and the PNG plots; None: RUN_DIR/eval."""
+  member: Optional[int] = None
+  """A population run's (train --seeds N) member to evaluate, 0 to N-1; None: the best at the
+  checkpoint's evaluation."""
 
   def __post_init__(self):
-    _check_ints(self, (("episodes", 1), ("episode", 0), ("checkpoint", 0)))
+    _check_ints(self, (("episodes", 1), ("episode", 0), ("checkpoint", 0), ("member", 0)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,9 +190,12 @@ class RenderArgs:
   """Frame height in pixels."""
   fps: int = 25
   """Frames per second; the video plays in real time."""
+  member: Optional[int] = None
+  """A population run's (train --seeds N) member to render, 0 to N-1; None: the best at the
+  checkpoint's evaluation."""
 
   def __post_init__(self):
-    _check_ints(self, (("episode", 0), ("checkpoint", 0)))
+    _check_ints(self, (("episode", 0), ("checkpoint", 0), ("member", 0)))
     for name in ("width", "height"):
       if not 16 <= getattr(self, name) <= 4096:
         raise ValueError(f"{name}: got {getattr(self, name)}, must be 16-4096 pixels")
@@ -637,7 +649,7 @@ def cmd_eval(argv: Sequence[str], context: _Context) -> int:
   console = _console()
   with _status(console, "restoring the checkpoint and evaluating…"):
     result = evaluate.evaluate_run(run_dir, args.checkpoint, args.episodes, args.episode,
-                                   args.fallback, console.print)
+                                   args.fallback, console.print, args.member)
   files = evaluate.write_evaluation(result, out)
   _print_eval_table(console, result.summary)
   console.print("wrote " + ", ".join(str(f) for f in files[::-1]))
@@ -654,9 +666,12 @@ def _print_eval_table(console, summary: dict[str, Any]) -> None:
           ("peak motor torque (Nm)", "peak_torque_max", lambda v: f"{v:.1f}"),
           ("mean return", "return_mean", lambda v: f"{v:.1f}"),
           ("physics blow-ups", "blowups", lambda v: f"{v:.0f}"))
+  member = summary.get("member")
+  of_member = ("" if member is None else f", member {member['index']} of {member['members']} "
+               f"(seed {member['seed']})")
   table = Table(title=f"{summary['task']}: {summary['episodes']} evaluation episodes "
                       f"(seed {summary['eval_seed']}), checkpoint {summary['checkpoint']} "
-                      f"({summary['env_steps']:,} env steps)")
+                      f"({summary['env_steps']:,} env steps){of_member}")
   table.add_column("")
   table.add_column(f"learned ({summary['algo']})", justify="right")
   table.add_column("classical PD", justify="right")
@@ -696,8 +711,11 @@ def cmd_render(argv: Sequence[str], context: _Context) -> int:
                              "imageio-ffmpeg); or write a GIF (--format gif)")
   session.setup_compilation_cache()
   console = _console()
+  if args.member is not None and args.policy != "learned":
+    raise CliError(f"--member {args.member} chooses a learned policy; it cannot go with "
+                   f"--policy {args.policy}")
   recording = evaluate.record_run(run_dir, args.policy, args.checkpoint, args.episode,
-                                  args.fallback, console.print)
+                                  args.fallback, console.print, args.member)
   with _status(console, "rendering…"):
     frames = evaluate.render_run(recording, out, args.width, args.height, args.fps)
   console.print(f"wrote {out} ({frames} frames, {args.width}x{args.height}, {args.fps} fps; "

@@ -22,6 +22,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
+from sea_jax.agents import population
 from sea_jax.app import runs
 from sea_jax.app import session
 
@@ -33,31 +34,47 @@ class LoadedPolicy:
   Attributes:
     spec: the run's config.
     setup: its envs and trainer.
-    params: the policy's parameters (host arrays).
+    params: the policy's parameters (host arrays); of a population run, one member's.
     meta: the checkpoint's meta (`chunk`, `env_steps`, ...).
+    member: a population run's member that `params` are (None for a single run).
   """
 
   spec: session.RunSpec
   setup: session.Setup
   params: Any
   meta: dict[str, Any]
+  member: Optional[int] = None
 
 
 def load_policy(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
-                fallback: bool = False, notify: Callable[[str], None] = print) -> LoadedPolicy:
-  """The learned policy of a run at a verified checkpoint (`session.restore_state`).
+                fallback: bool = False, notify: Callable[[str], None] = print,
+                member: Optional[int] = None) -> LoadedPolicy:
+  """The learned policy of a run at a verified checkpoint (`session.restore_state`); of a
+  population run (`sea-jax train --seeds N`), member `member`'s, by default the best at the
+  checkpoint's evaluation (its meta's `best_member`; member 0 where none was evaluated).
 
   Raises:
-    RunError: a missing or corrupt run directory, config or checkpoint.
+    RunError: a missing or corrupt run directory, config or checkpoint; `member` out of range
+      or given for a run that is not a population.
     ConfigError: the run's config is refused by the env or trainer.
   """
   run_dir = runs.check_run_dir(run_dir)
   spec = session.load_spec(run_dir)
+  if member is not None and not spec.options.get("seeds"):
+    raise runs.RunError(f"--member {member}: the run {run_dir} is one run, not a population "
+                        "(sea-jax train --seeds N)")
   setup = session.make_setup(spec)
+  if member is not None and not 0 <= member < len(setup.members):
+    raise runs.RunError(f"--member: got {member}, the run {run_dir} has {len(setup.members)} "
+                        f"members (0-{len(setup.members) - 1})")
   state, meta = session.restore_state(setup, run_dir, checkpoint, fallback, notify)
   params = setup.policy_params(state)
   del state
-  return LoadedPolicy(spec=spec, setup=setup, params=params, meta=meta)
+  if setup.members is not None:
+    if member is None:
+      member = int(meta.get("best_member") or 0)
+    params = population.member(params, member)
+  return LoadedPolicy(spec=spec, setup=setup, params=params, meta=meta, member=member)
 
 
 @dataclasses.dataclass
@@ -132,7 +149,8 @@ def _nominal(setup: session.Setup) -> Optional[_Controller]:
 
 def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
                  episodes: int = 256, episode: int = 0, fallback: bool = False,
-                 notify: Callable[[str], None] = print) -> Evaluation:
+                 notify: Callable[[str], None] = print, member: Optional[int] = None
+                 ) -> Evaluation:
   """TASK_SPEC's evaluation of a run's learned policy, of the classical controller (Tomei's
   PD with gravity compensation) and, where the learner has one, of its nominal controller alone
   (demo-dpg: the DMP replayed through the internal controller) on the same `episodes` episodes
@@ -143,7 +161,7 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
   """
   from sea_jax.envs import evaluation
 
-  loaded = load_policy(run_dir, checkpoint, fallback, notify)
+  loaded = load_policy(run_dir, checkpoint, fallback, notify, member)
   spec = loaded.spec
   columns = {"learned": _learned(loaded, f"learned ({spec.algo})"),
              "classical": _classical(spec)}
@@ -156,6 +174,9 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
       "episodes": episodes, "eval_seed": evaluation.EVAL_SEED,
       "solve_rate": evaluation.SOLVE_RATE,
   }
+  if loaded.member is not None:  # a population run: which member, from which seed
+    summary["member"] = {"index": loaded.member, "seed": loaded.setup.members[loaded.member],
+                         "members": len(loaded.setup.members)}
   records = {}
   for key, controller in columns.items():
     summary[key] = controller.evaluate(episodes).summary()
@@ -220,7 +241,8 @@ class Recording:
 
 def record_run(run_dir: os.PathLike | str, policy: str = "learned",
                checkpoint: Optional[int] = None, episode: int = 0, fallback: bool = False,
-               notify: Callable[[str], None] = print) -> Recording:
+               notify: Callable[[str], None] = print, member: Optional[int] = None
+               ) -> Recording:
   """One evaluation episode (TASK_SPEC's evaluation seed) of the run's learned policy
   (`policy="learned"`), of the classical controller (`"classical"`) or of the learner's nominal
   controller alone (`"nominal"`, e.g. demo-dpg's DMP).
@@ -230,8 +252,9 @@ def record_run(run_dir: os.PathLike | str, policy: str = "learned",
       none (a learner from scratch).
   """
   if policy == "learned":
-    loaded = load_policy(run_dir, checkpoint, fallback, notify)
-    controller = _learned(loaded, f"checkpoint {loaded.meta['chunk']}")
+    loaded = load_policy(run_dir, checkpoint, fallback, notify, member)
+    controller = _learned(loaded, f"checkpoint {loaded.meta['chunk']}" + (
+        "" if loaded.member is None else f", member {loaded.member}"))
     spec, env = loaded.spec, loaded.setup.policy_env(loaded.params)
   else:
     spec = session.load_spec(runs.check_run_dir(run_dir))

@@ -48,9 +48,15 @@ def learning_curve(rows: Sequence[Mapping[str, Any]], path: os.PathLike | str,
   steps = np.array([_num(r.get("env_steps")) for r in rows], float)
   evals = [r for r in rows if r.get("eval/success_rate") is not None]
   e_steps = np.array([r["env_steps"] for r in evals], float)
+  members = sorted({int(k.split("/")[1]) for r in evals for k in r
+                    if k.startswith("member/") and k.endswith("/eval/success_rate")})
+  for i in members:  # a population run: each member thin, the median as the run's curve
+    key = f"member/{i}/eval/success_rate"
+    top.plot(e_steps, [100 * _num(r.get(key)) for r in evals], "-", color="tab:blue", lw=0.7,
+             alpha=0.35, label="members" if i == members[0] else None)
   if evals:
     top.plot(e_steps, [100 * r["eval/success_rate"] for r in evals], "o-", color="tab:blue",
-             label="learned policy")
+             label="learned policy" + (f" (median of {len(members)})" if members else ""))
   top.axhline(90, color="gray", ls="--", lw=1, label="solved (90%)")
   top.set_ylim(-3, 103)
   top.set_ylabel("success rate (%)")

@@ -33,6 +33,7 @@ import time
 from typing import Any, Callable, Optional, Sequence
 
 from sea_jax.agents import loop
+from sea_jax.agents import population
 from sea_jax.agents import registry
 from sea_jax.envs import env as env_lib
 from sea_jax.envs import make
@@ -48,7 +49,7 @@ stopped by `max_chunks` did what it was asked and exits with 0."""
 PROFILE_FILE = "profile.json"
 """`sea-jax train --profile`'s output in the run directory (`agents.profiling.breakdown`)."""
 RUN_OPTIONS = {"checkpoint_every": None, "keep_checkpoints": 2, "eval_episodes": None,
-               "tensorboard": False}
+               "tensorboard": False, "seeds": None}
 """The run options stored in `config.json` (`run`), with their defaults."""
 
 
@@ -183,13 +184,16 @@ class Setup:
     spec: the run's config.
     train_env: the env of training.
     eval_env: the task's full-length env (TASK_SPEC's evaluation, `loop.full_length_env`).
-    trainer: the agent's `loop.Trainer`.
+    trainer: the agent's `loop.Trainer` (for a population, `population.make_population`'s).
+    members: a population's seeds (run option `seeds`: N members from the agent's `seed`);
+      None for a single run.
   """
 
   spec: RunSpec
   train_env: env_lib.SeaEnv
   eval_env: env_lib.SeaEnv
   trainer: loop.Trainer
+  members: Optional[tuple[int, ...]] = None
 
   def policy_params(self, state: Any) -> Any:
     return self.trainer.policy_params(state)
@@ -225,8 +229,12 @@ def make_setup(spec: RunSpec) -> Setup:
     trainer = module.make_trainer(spec.agent, train_env)
   except ValueError as e:
     raise ConfigError(f"--{spec.algo}: {e}") from None
+  members = None
+  if spec.options.get("seeds"):  # a population: N runs in one program
+    members = tuple(range(spec.agent.seed, spec.agent.seed + int(spec.options["seeds"])))
+    trainer = population.make_population(trainer, members)
   return Setup(spec=spec, train_env=train_env, eval_env=loop.full_length_env(train_env),
-               trainer=trainer)
+               trainer=trainer, members=members)
 
 
 def initial_state(setup: Setup) -> Any:
@@ -379,6 +387,10 @@ class TrainSession:
     """
     spec = self.spec
     setup = make_setup(spec)  # before any file is written
+    if self.profile and setup.members is not None:
+      raise ConfigError("--profile times the chunk of one run; it cannot go with --seeds "
+                        f"{len(setup.members)} (profile one member's run instead)")
+    self._best_member = None
     t_start = time.monotonic()
     state = initial_state(setup)
     keep = spec.options["keep_checkpoints"]
@@ -397,6 +409,7 @@ class TrainSession:
         ckpts.close()
         raise
       steps = meta["env_steps"]
+      self._best_member = meta.get("best_member")
       walltime0 = float(meta.get("walltime_s") or 0.0)
       last_success = meta.get("success_rate")
       if self._complete(steps, last_success):
@@ -442,10 +455,12 @@ class TrainSession:
     episodes, seed = eval_schedule(spec)
     evaluate_fn = loop.task_spec_evaluation(setup.eval_env, setup.trainer.make_policy, episodes,
                                             seed, setup.trainer.policy_env)
+    if setup.members is not None:  # every member on the same episodes, in one program
+      evaluate_fn = population.vmap_evaluation(evaluate_fn)
     reporter = Reporter(self.console, spec.agent.num_timesteps, steps)
     writer = None
     saved = {"chunk": chunk, "metrics_size": runs.metrics_size(run_dir)}
-    track = {"steps": steps, "success": last_success}
+    track = {"steps": steps, "success": last_success, "best_member": self._best_member}
     status = {"value": "finished"}
     max_chunks = self.max_chunks
 
@@ -454,6 +469,10 @@ class TrainSession:
       row = {"chunk": p.chunk, "env_steps": p.env_steps}
       row.update({k: v for k, v in m.items() if k.startswith("train/")
                   and k not in ("train/env_steps", "train/sps", "train/chunk_s")})
+      # A population's members (`member/<i>/train/...`, `member/<i>/eval/...`) and its best.
+      row.update({k: v for k, v in m.items() if k.startswith(("member/", "population/"))})
+      if "population/best_member" in m:
+        track["best_member"] = int(m["population/best_member"])
       row["train/env_steps"] = float(p.env_steps)
       if p.evaluated:
         row.update({k: v for k, v in m.items() if k.startswith("eval/") and k != "eval/time_s"})
@@ -493,6 +512,8 @@ class TrainSession:
               "walltime_s": walltime0 + time.monotonic() - t_start, "success_rate": p.success,
               "reason": "periodic" if should_save(p) else status["value"],
               "algo": spec.algo, "task": spec.task}
+      if setup.members is not None:
+        meta["best_member"] = track.get("best_member")
       ckpts.save(p.chunk, state, meta)
       saved["chunk"], saved["metrics_size"] = p.chunk, runs.metrics_size(run_dir)
 
@@ -556,6 +577,9 @@ class TrainSession:
     solved = last_success is not None and last_success >= evaluation.SOLVE_RATE
     result = (f"success {100 * last_success:.1f}%" + (" (solved)" if solved else "")
               if last_success is not None else "not evaluated")
+    if setup.members is not None and last_success is not None:
+      result += (f" (the median of {len(setup.members)} members; the best is member "
+                 f"{track.get('best_member')})")
     self.console.print(f"done: {steps:,} env steps in {_duration(elapsed)}, {result}; "
                        f"checkpoint {where}")
     if self.profile:

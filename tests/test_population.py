@@ -1,0 +1,182 @@
+"""Populations (`sea_jax.agents.population`): many runs of one agent in one compiled program."""
+
+import jax
+import numpy as np
+import pytest
+
+from sea_jax.agents import loop, population, ppo
+from sea_jax.envs import env as env_lib
+from sea_jax.sim import model
+
+TINY_PPO = dict(num_envs=8, action_repeat=1, unroll_length=4, num_minibatches=2,
+                num_updates_per_batch=2, iterations_per_chunk=2, policy_hidden_sizes=(16,),
+                value_hidden_sizes=(16,), eval_episodes=4, num_timesteps=128, eval_every=1)
+
+
+def cheap_env(**overrides) -> env_lib.SeaEnv:
+  """`reach`, position mode, fused backend, 10 ms physics steps, one per control step."""
+  return env_lib.SeaEnv(env_lib.EnvConfig(arm=model.ArmConfig(timestep=0.01), substeps=1,
+                                          backend="fused", episode_length=20, **overrides))
+
+
+def _max_difference(a, b) -> float:
+  return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
+             if np.size(x) else 0.0 for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+@pytest.fixture(scope="module")
+def runs():
+  """Seed 5 alone, and a population of seeds (2, 5) through the same host loop."""
+  config = ppo.PPOConfig(**TINY_PPO, seed=5)
+  trainer = ppo.make_trainer(config, cheap_env())
+  alone, alone_metrics = loop.run_chunks(trainer)
+  pop = population.make_population(trainer, (2, 5))
+  together, pop_metrics = loop.run_chunks(pop)
+  return trainer, pop, alone, alone_metrics, together, pop_metrics
+
+
+def test_a_member_is_the_run_alone_up_to_float32_rounding(runs):
+  trainer, pop, alone, alone_metrics, together, pop_metrics = runs
+  # The same number of chunks and env steps (the loop counts a stacked state's first member).
+  assert pop.env_steps(together) == trainer.env_steps(alone) == 128
+  assert pop_metrics["train/env_steps"] == alone_metrics["train/env_steps"]
+  # Every leaf of member 1 (seed 5) equals the run alone's to float32 rounding; integer leaves
+  # (counters, keys) exactly.
+  mine = population.member(together, 1)
+  for x, y in zip(jax.tree.leaves(alone), jax.tree.leaves(mine)):
+    x, y = np.asarray(x), np.asarray(y)
+    assert x.shape == y.shape and x.dtype == y.dtype
+    if np.issubdtype(x.dtype, np.integer) or x.dtype == bool:
+      np.testing.assert_array_equal(x, y)
+    else:
+      np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-5)
+  with pytest.raises(ValueError, match="seeds"):  # checked before anything is built
+    population.make_population(trainer, (1, 1))
+  # Member 0 (seed 2) is another run, not a copy.
+  assert _max_difference(population.member(together, 0), alone) > 1e-2
+  # Its metrics under member/1/..., the medians under the plain names.
+  mine = population.member_metrics(pop_metrics, 1)
+  for name in ("train/policy_loss", "eval/episode_reward", "eval/final_error_median"):
+    assert mine[name] == pytest.approx(alone_metrics[name], rel=1e-3, abs=1e-5)
+  other = population.member_metrics(pop_metrics, 0)
+  assert pop_metrics["eval/final_error_median"] == pytest.approx(
+      np.median([mine["eval/final_error_median"], other["eval/final_error_median"]]), rel=1e-6)
+  best = int(pop_metrics["population/best_member"])
+  assert best in (0, 1)
+  assert population.member_metrics(pop_metrics, best)["eval/success_rate"] == max(
+      mine["eval/success_rate"], other["eval/success_rate"])
+
+
+def test_member_policies_act_as_the_run_alone(runs):
+  trainer, pop, alone, _, together, _ = runs
+  params = pop.policy_params(together)
+  assert {np.shape(x)[0] for x in jax.tree.leaves(params)} == {2}
+  obs = np.linspace(-1, 1, 3 * 22, dtype=np.float32).reshape(3, 22)
+  a_alone, _ = trainer.make_policy(trainer.policy_params(alone))(obs, jax.random.PRNGKey(0))
+  a_member, _ = pop.make_policy(population.member(params, 1))(obs, jax.random.PRNGKey(0))
+  np.testing.assert_allclose(a_member, a_alone, rtol=1e-4, atol=1e-5)
+
+
+def test_summaries_and_the_best_member():
+  stacked = {"eval/success_rate": np.array([0.5, 0.9, 0.9], np.float32),
+             "eval/final_error_median": np.array([0.01, 0.03, 0.02], np.float32)}
+  out = population.evaluation_summary(stacked)
+  assert float(out["eval/success_rate"]) == pytest.approx(0.9)  # the median
+  assert float(out["member/0/eval/success_rate"]) == 0.5
+  assert int(out["population/best_member"]) == 2  # best success, then the lower error
+  assert int(out["population/solved_members"]) == 2
+  assert population.member_metrics({"member/1/a": 1.0, "member/11/a": 2.0, "a": 3.0}, 1) == {
+      "a": 1.0}
+
+
+@pytest.mark.parametrize("seeds", [(), (1, 1), (-1,), (0.5,), "01", (True,), None])
+def test_bad_seeds_are_refused_in_one_line(seeds):
+  with pytest.raises(ValueError, match=r"^seeds: got .*distinct integers >= 0"):
+    population.check_seeds(seeds)
+  assert population.check_seeds([3, np.int64(1)]) == (3, 1)
+
+
+# --------------------------------------------------------------------------------------------
+# `sea-jax train --seeds N`, its resume, and eval of a member.
+# --------------------------------------------------------------------------------------------
+
+# 4 chunks of 2 iterations x 4 envs x 5 steps = 160 env steps; evaluations after chunks 2, 4.
+CLI_PPO = ["train", "--algo", "ppo", "--task", "seed", "--env.backend", "fused",
+           "--env.episode-length", "10", "--ppo.num-timesteps", "160", "--ppo.num-envs", "4",
+           "--ppo.num-minibatches", "2", "--ppo.unroll-length", "5",
+           "--ppo.iterations-per-chunk", "2", "--ppo.action-repeat", "1",
+           "--ppo.policy-hidden-sizes", "8", "--ppo.value-hidden-sizes", "8",
+           "--ppo.eval-every", "2", "--eval-episodes", "4", "--seeds", "2", "--ppo.seed", "4"]
+
+
+def _cli(argv, capsys):
+  from sea_jax.app import cli
+  capsys.readouterr()
+  code = cli.main([str(a) for a in argv])
+  out, err = capsys.readouterr()
+  return code, out, err
+
+
+def _rows(run_dir):
+  from sea_jax.app import runs
+  return [{k: v for k, v in row.items() if not k.startswith("time/")}
+          for row in runs.read_metrics(run_dir)]
+
+
+def test_the_cli_trains_resumes_and_evaluates_a_population(tmp_path, capsys):
+  import json
+  from sea_jax.app import runs, session
+  code, out, err = _cli([*CLI_PPO, "--runs-dir", tmp_path, "--name", "pop"], capsys)
+  assert code == 0, err
+  assert "median of 2 members" in out
+  run = tmp_path / "pop"
+  assert json.loads((run / "config.json").read_text())["run"]["seeds"] == 2
+  rows = _rows(run)
+  assert [r["chunk"] for r in rows] == [1, 2, 3, 4]
+  last = rows[-1]
+  for i in (0, 1):
+    assert 0.0 <= last[f"member/{i}/eval/success_rate"] <= 1.0
+    assert np.isfinite(last[f"member/{i}/train/policy_loss"])
+  assert last["member/0/train/policy_loss"] != last["member/1/train/policy_loss"]  # two seeds
+  assert last["population/best_member"] in (0.0, 1.0)
+  # The state holds both members; the checkpoint's meta names the best.
+  spec = session.load_spec(run)
+  setup = session.make_setup(spec)
+  assert setup.members == (4, 5)
+  state, meta = session.restore_state(setup, run)
+  assert meta["best_member"] == int(last["population/best_member"])
+  assert {np.shape(x)[0] for x in jax.tree.leaves(setup.policy_params(state))} == {2}
+  # A resumed population continues exactly.
+  code, _, err = _cli([*CLI_PPO, "--runs-dir", tmp_path, "--name", "pop2", "--max-chunks", 2],
+                      capsys)
+  assert code == 0, err
+  code, _, err = _cli(["train", "--resume", tmp_path / "pop2"], capsys)
+  assert code == 0, err
+  assert _rows(tmp_path / "pop2") == rows
+  # --seeds is the run's: a resume may not change it.
+  code, _, err = _cli(["train", "--resume", run, "--seeds", "3"], capsys)
+  assert code == 2 and "--seeds 3 contradicts the run" in err
+  # eval: the best member by default, another by --member, one that does not exist refused.
+  code, out, err = _cli(["eval", run, "--episodes", 4], capsys)
+  assert code == 0, err
+  summary = json.loads((run / "eval" / "summary.json").read_text())
+  assert summary["member"] == {"index": meta["best_member"], "members": 2,
+                               "seed": 4 + meta["best_member"]}
+  assert summary["learned"]["success_rate"] == last[
+      f"member/{meta['best_member']}/eval/success_rate"]
+  code, out, err = _cli(["eval", run, "--episodes", 4, "--member", 1 - meta["best_member"],
+                         "--out", tmp_path / "other"], capsys)
+  assert code == 0, err
+  assert json.loads((tmp_path / "other" / "summary.json").read_text())["member"]["index"] == (
+      1 - meta["best_member"])
+  before = (run / "eval" / "summary.json").read_bytes()
+  code, _, err = _cli(["eval", run, "--member", 2], capsys)
+  assert code == 2 and "--member: got 2" in err and "2 members (0-1)" in err
+  assert (run / "eval" / "summary.json").read_bytes() == before  # nothing lost
+  # Bad --seeds values: one line, exit 2, no run directory.
+  for bad in ("0", "-2", "x"):
+    code, _, err = _cli([*CLI_PPO[:-4], "--seeds", bad, "--runs-dir", tmp_path, "--name",
+                         "bad"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "seeds" in err, err
+  assert not (tmp_path / "bad").exists()
+  del runs
