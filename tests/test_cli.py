@@ -48,12 +48,7 @@ PPO = ["train", "--algo", "ppo", "--task", "seed", "--env.backend", "fused",
 NUM_CHUNKS = 4
 
 
-def _run(argv, capsys):
-  """`cli.main(argv)` in-process: `(exit code, stdout, stderr)`."""
-  capsys.readouterr()
-  code = cli.main([str(a) for a in argv])
-  out, err = capsys.readouterr()
-  return code, out, err
+_run = workers.run_cli  # `cli.main(argv)` in-process: `(exit code, stdout, stderr)`
 
 
 def _digest(run_dir):

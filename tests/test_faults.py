@@ -36,11 +36,7 @@ DDPG = ["train", "--algo", "ddpg", "--task", "reach", "--env.backend", "fused",
         "--keep-checkpoints", "3"]
 
 
-def _run(argv, capsys):
-  capsys.readouterr()
-  code = cli.main([str(a) for a in argv])
-  out, err = capsys.readouterr()
-  return code, out, err
+_run = workers.run_cli  # `cli.main(argv)` in-process: `(exit code, stdout, stderr)`
 
 
 def _digest(root):

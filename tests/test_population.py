@@ -4,6 +4,7 @@ import jax
 import numpy as np
 import pytest
 
+import workers
 from sea_jax.agents import loop, population, ppo
 from sea_jax.envs import env as env_lib
 from sea_jax.sim import model
@@ -109,12 +110,7 @@ CLI_PPO = ["train", "--algo", "ppo", "--task", "seed", "--env.backend", "fused",
            "--ppo.eval-every", "2", "--eval-episodes", "4", "--seeds", "2", "--ppo.seed", "4"]
 
 
-def _cli(argv, capsys):
-  from sea_jax.app import cli
-  capsys.readouterr()
-  code = cli.main([str(a) for a in argv])
-  out, err = capsys.readouterr()
-  return code, out, err
+_cli = workers.run_cli  # `cli.main(argv)` in-process: `(exit code, stdout, stderr)`
 
 
 def _rows(run_dir):

@@ -81,3 +81,14 @@ def run_two_processes(code: str, out_dir: pathlib.Path, timeout: float) -> list[
   for p, log in zip(procs, logs):
     assert p.returncode == 0, log[-4000:]
   return outs
+
+
+def run_cli(argv, capsys) -> tuple[int, str, str]:
+  """`sea-jax` in-process (`cli.main(argv)`, each argument as a string): `(exit code, stdout,
+  stderr)` of this command alone (pytest's `capsys` is read before and after)."""
+  from sea_jax.app import cli
+
+  capsys.readouterr()
+  code = cli.main([str(a) for a in argv])
+  out, err = capsys.readouterr()
+  return code, out, err
