@@ -409,6 +409,8 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
       "env_steps": steps,
       "episodes": steps / episode_length(run) if steps is not None else None,
       "best_success_rate": best["success_rate"] if best else None,
+      # The solving (or last) evaluation's success: what the run reached, where it did not solve.
+      "last_success_rate": at["success_rate"] if at else None,
       "final_error_median": best["final_error_median"] if best else None,
       "compile_chunk_s": run.get("compile_chunk_s"),
       "mjx_check_success_rate": (run.get("mjx_check") or {}).get("success_rate"),
@@ -441,7 +443,8 @@ def aggregate(rows: list[dict[str, Any]], extra_keys: tuple[str, ...] = ()
                               if row["solved"] else None)
     row["time_to_solve_s_range"] = [times[0], times[-1]] if solved and len(solved) == n else (
         [times[0], None] if solved else None)
-    for key in ("env_steps", "episodes", "best_success_rate", "final_error_median",
+    for key in ("env_steps", "episodes", "best_success_rate", "last_success_rate",
+                "final_error_median",
                 "compile_chunk_s", "mjx_check_success_rate", "evaluations") + CONTACT_KEYS + (
                     extra_keys):
       values = [r[key] for r in group if r.get(key) is not None]
@@ -707,7 +710,8 @@ def print_table(rows: list[dict[str, Any]], cap: float, machine: dict[str, Any])
   force_head = f" {'peak force N':>19} {'max N':>17}" if contact else ""
   head = (f"{'agent':<22} {'task':<13} {'solved':>6} {'time s':>17} {'env steps':>25} "
           f"{'episodes':>17} "
-          f"{'best succ':>19} {'err med':>21} {'compile s':>15} {'mjx succ':>8}{force_head}"
+          f"{'best succ':>19} {'last succ':>19} {'err med':>21} {'compile s':>15} "
+          f"{'mjx succ':>8}{force_head}"
           "  status")
   print(head)
   print("-" * len(head))
@@ -719,8 +723,8 @@ def print_table(rows: list[dict[str, Any]], cap: float, machine: dict[str, Any])
     print(f"{r['agent']:<22} {r['task']:<13} {r['solved_seeds']:>4}/{n} "
           f"{fmt(r, 'time_to_solve_s', '.1f', 17)} {fmt(r, 'env_steps', ',.0f', 25)} "
           f"{fmt(r, 'episodes', ',.0f', 17)} "
-          f"{fmt(r, 'best_success_rate', '.3f', 19)} {fmt(r, 'final_error_median', '.4f', 21)} "
-          f"{fmt(r, 'compile_chunk_s', '.1f', 15)} "
+          f"{fmt(r, 'best_success_rate', '.3f', 19)} {fmt(r, 'last_success_rate', '.3f', 19)} "
+          f"{fmt(r, 'final_error_median', '.4f', 21)} {fmt(r, 'compile_chunk_s', '.1f', 15)} "
           f"{format(mjx, '.3f') if mjx is not None else '-':>8}{force}  {r['status']}")
 
 

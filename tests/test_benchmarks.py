@@ -5,6 +5,7 @@
 
 import importlib.util
 import pathlib
+import time
 
 import pytest
 
@@ -218,6 +219,7 @@ def test_insert_runs_on_mjx_and_its_rows_carry_the_peak_contact_force(tts, tmp_p
   def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
               cpus=None):
     seen.append((overrides["seed"], frozenset(cpus)))
+    time.sleep(0.3)  # long enough for the runs to overlap, so both cores are in use
     curve = [dict(wall_s=w, env_steps=100 * w, success_rate=0.1 * w,
                   final_error_median=0.05, peak_contact_force_median=10.0 + w + overrides["seed"],
                   peak_contact_force_max=40.0 + w) for w in (1, 2)]
