@@ -33,7 +33,6 @@ import tempfile
 from typing import Any
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
-SOLVE = 0.9
 
 
 def _time_to_solve():
@@ -85,10 +84,9 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
     clock["last"] = now()
     m = p.metrics
     rates = ([m["eval/success_rate"]] if alone else
-             [m[population.MEMBER.format(i=i, name="eval/success_rate")]
-              for i in range(len(seeds))])
+             [population.member_metrics(m, i)["eval/success_rate"] for i in range(len(seeds))])
     for i, r in enumerate(rates):
-      if r >= SOLVE and i not in solved_at:
+      if r >= evaluation.SOLVE_RATE and i not in solved_at:
         solved_at[i] = clock["last"]
     record["curve"].append({"wall_s": clock["last"], "env_steps": p.env_steps,
                             "success_rates": rates, "eval_s": m["eval/time_s"],

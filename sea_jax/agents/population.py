@@ -162,7 +162,6 @@ def make_population(trainer: loop.Trainer, seeds: Sequence[int]) -> loop.Trainer
                       policy_env=trainer.policy_env, nominal=trainer.nominal)
 
 
-
 def train(make_trainer, config, env, seeds: Sequence[int],
           progress_fn: Optional[loop.ProgressFn] = None, eval_env=None,
           ) -> tuple[Any, Any, dict[str, float]]:
