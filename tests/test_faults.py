@@ -361,6 +361,7 @@ def test_a_config_the_trainer_refuses_is_one_line(run_dir, capsys, monkeypatch):
     raise ValueError("noise_std: got nan, must be finite")
 
   monkeypatch.setattr(ddpg, "make_trainer", refuse)
+  session.forget_setups()  # an earlier command's setup of this run would not ask make_trainer
   before = _digest(run_dir)
   code, _, err = _run(["train", "--resume", run_dir], capsys)
   assert "--ddpg: noise_std: got nan, must be finite" in _one_line(code, err, "train")
@@ -373,9 +374,10 @@ def test_a_config_the_trainer_refuses_is_one_line(run_dir, capsys, monkeypatch):
 
 
 def test_second_ctrl_c_aborts_within_a_second_inside_a_chunk(tmp_path):
-  # Chunks of 4000 vectorized steps: seconds each, so both presses land inside one chunk.
+  # Chunks of 8000 vectorized steps: seconds each (4.3 s on a 2-core AMD EPYC, against a 0.08 s
+  # latency), so both presses land inside one chunk.
   argv = [a for a in DDPG]
-  argv[argv.index("--ddpg.steps-per-chunk") + 1] = "40000"  # a chunk of seconds, on any machine
+  argv[argv.index("--ddpg.steps-per-chunk") + 1] = "8000"  # a chunk of seconds, on any machine
   argv[argv.index("--ddpg.num-timesteps") + 1] = "10000000"
   proc = subprocess.Popen(
       [sys.executable, "-m", "sea_jax.app.cli", *argv, "--runs-dir", str(tmp_path), "--name", "r"],

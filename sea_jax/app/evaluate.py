@@ -102,40 +102,53 @@ class Evaluation:
 class _Controller:
   """A controller of `sea-jax eval` / `render`: its env and policy as functions of `params`
   (the learned policy's parameters, passed to the compiled programs as arguments; None for a
-  controller with nothing learned)."""
+  controller with nothing learned). With a `setup`, its compiled programs are kept in the
+  setup's `programs` under `key` (a later command in the same process runs them again without
+  tracing)."""
 
   label: str
   env: Callable[[Any], Any]
   policy: Callable[[Any], Any]
   params: Any = None
+  setup: Optional[session.Setup] = None
+  key: str = ""
+
+  def _program(self, name: str, arg: int, build: Callable[[], Callable[[Any], Any]]):
+    if self.setup is None:
+      return build()
+    return self.setup.program((self.key, name, arg), build)
 
   def evaluate(self, episodes: int):
     """TASK_SPEC's evaluation on `episodes` episodes (`evaluation.evaluate`), compiled."""
     import jax
     from sea_jax.envs import evaluation
-    return jax.jit(lambda p: evaluation.evaluate(self.env(p), self.policy(p),
-                                                 num_episodes=episodes))(self.params)
+    env, policy = self.env, self.policy
+    return self._program("evaluate", episodes, lambda: jax.jit(
+        lambda p: evaluation.evaluate(env(p), policy(p), num_episodes=episodes)))(self.params)
 
   def record(self, episode: int) -> dict[str, np.ndarray]:
     """One evaluation episode (`evaluation.record_episode`), as numpy arrays."""
     import jax
     from sea_jax.envs import evaluation
-    record = jax.jit(lambda p: evaluation.record_episode(self.env(p), self.policy(p),
-                                                         episode=episode))(self.params)
+    env, policy = self.env, self.policy
+    record = self._program("record", episode, lambda: jax.jit(
+        lambda p: evaluation.record_episode(env(p), policy(p), episode=episode)))(self.params)
     return {k: np.asarray(v) for k, v in record.items()}
 
 
 def _learned(loaded: LoadedPolicy, label: str) -> _Controller:
-  return _Controller(label, loaded.setup.policy_env, loaded.setup.policy_fn, loaded.params)
+  return _Controller(label, loaded.setup.policy_env, loaded.setup.policy_fn, loaded.params,
+                     loaded.setup, "learned")
 
 
-def _classical(spec: session.RunSpec) -> _Controller:
+def _classical(spec: session.RunSpec, setup: Optional[session.Setup] = None) -> _Controller:
   """Tomei's PD with gravity compensation on the run's task."""
   from sea_jax.envs import baselines
   from sea_jax.envs import evaluation
   env = session.classical_env(spec.env)
   fn = evaluation.state_policy(baselines.make_classical_policy(env))
-  return _Controller("classical (PD + gravity compensation)", lambda p: env, lambda p: fn)
+  return _Controller("classical (PD + gravity compensation)", lambda p: env, lambda p: fn,
+                     setup=setup, key="classical")
 
 
 def _nominal(setup: session.Setup) -> Optional[_Controller]:
@@ -144,7 +157,7 @@ def _nominal(setup: session.Setup) -> Optional[_Controller]:
   if nominal is None:
     return None
   label, env, fn = nominal
-  return _Controller(label, lambda p: env, lambda p: fn)
+  return _Controller(label, lambda p: env, lambda p: fn, setup=setup, key="nominal")
 
 
 def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
@@ -164,7 +177,7 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
   loaded = load_policy(run_dir, checkpoint, fallback, notify, member)
   spec = loaded.spec
   columns = {"learned": _learned(loaded, f"learned ({spec.algo})"),
-             "classical": _classical(spec)}
+             "classical": _classical(spec, loaded.setup)}
   nominal = _nominal(loaded.setup)
   if nominal is not None:  # the learner's own starting point, e.g. the DMP replayed alone
     columns["nominal"] = nominal

@@ -13,7 +13,8 @@ refuses), each with a one-line message; the CLI prints it and exits with code 2.
 Public API:
   `RunSpec`, `load_spec(run_dir)`, `spec_options(...)`: a run's resolved config.
   `make_env(config)`: the one place an env is built from its config.
-  `Setup`, `make_setup(spec)`: envs and trainer of a run; `initial_state(setup)`.
+  `Setup`, `make_setup(spec)`: envs and trainer of a run (kept for reuse in the process;
+    `forget_setups()`); `initial_state(setup)`.
   `restore_state(setup, run_dir, chunk, fallback, notify)`: a checkpoint's `TrainState`.
   `eval_schedule(spec)`: episodes and seed of the evaluations during training.
   `TrainSession(...).run() -> exit code`.
@@ -22,7 +23,9 @@ Public API:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import json
 import math
 import os
 import pathlib
@@ -187,6 +190,8 @@ class Setup:
     trainer: the agent's `loop.Trainer` (for a population, `population.make_population`'s).
     members: a population's seeds (run option `seeds`: N members from the agent's `seed`);
       None for a single run.
+    programs: the setup's own functions for `jax.jit` (`program`), shared by every `Setup`
+      that `make_setup` returns for the same envs and trainer.
   """
 
   spec: RunSpec
@@ -194,6 +199,27 @@ class Setup:
   eval_env: env_lib.SeaEnv
   trainer: loop.Trainer
   members: Optional[tuple[int, ...]] = None
+  programs: dict[Any, Callable[..., Any]] = dataclasses.field(default_factory=dict, repr=False,
+                                                              compare=False)
+
+  def program(self, key: Any, build: Callable[[], Callable[..., Any]]) -> Callable[..., Any]:
+    """`build()`'s function, built once per `key` for these envs and trainer: handing JAX the
+    same function object again lets its in-process caches skip the tracing, lowering and
+    compiling of a program it has run (all of a program's inputs are its arguments)."""
+    if key not in self.programs:
+      self.programs[key] = build()
+    return self.programs[key]
+
+  def evaluate_fn(self, episodes: int, seed: int) -> Callable[[Any], Any]:
+    """TASK_SPEC's evaluation of the policy parameters during training
+    (`loop.task_spec_evaluation`, every member at once for a population), on `episodes`
+    episodes from `seed`."""
+    def build():
+      fn = loop.task_spec_evaluation(self.eval_env, self.trainer.make_policy, episodes, seed,
+                                     self.trainer.policy_env)
+      # A population: every member on the same episodes, in one program.
+      return fn if self.members is None else population.vmap_evaluation(fn)
+    return self.program(("evaluate", episodes, seed), build)
 
   def policy_params(self, state: Any) -> Any:
     return self.trainer.policy_params(state)
@@ -216,13 +242,48 @@ class Setup:
     return nominal.label, nominal.env(self.eval_env), evaluation.obs_policy(nominal.policy)
 
 
+SETUP_CACHE_SIZE = 4
+"""How many setups `make_setup` keeps for reuse in one process (the most recently used)."""
+_SETUPS: "collections.OrderedDict[str, Setup]" = collections.OrderedDict()
+
+
+def _setup_key(spec: RunSpec) -> str:
+  """What a setup is built from: the algorithm, the env's and agent's configs, the population's
+  size, the devices, and the size and time of a file the agent reads (a demonstration)."""
+  import jax
+
+  files = []
+  for value in dataclasses.asdict(spec.agent).values():
+    if isinstance(value, (str, os.PathLike)) and os.path.isfile(value):
+      st = os.stat(value)
+      files.append([os.path.abspath(value), st.st_size, st.st_mtime_ns])
+  return json.dumps({"algo": spec.algo, "env": runs.to_jsonable(spec.env),
+                     "agent": runs.to_jsonable(spec.agent), "seeds": spec.options.get("seeds"),
+                     "devices": [str(d) for d in jax.devices()], "files": files},
+                    sort_keys=True, default=str)
+
+
+def forget_setups() -> None:
+  """Drops the setups `make_setup` keeps (e.g. after replacing an agent's `make_trainer`)."""
+  _SETUPS.clear()
+
+
 def make_setup(spec: RunSpec) -> Setup:
   """Builds the envs and the trainer of a run (before any file is written: the trainer
   validates the config against the env and the devices).
 
+  A process keeps the last `SETUP_CACHE_SIZE` setups: a command with the same algorithm, env
+  and agent configs as an earlier one in the same process (a resume, `eval` after `train` in a
+  notebook or a test) gets the same envs, trainer and `programs`, so JAX runs their compiled
+  programs again without tracing them (the returned `Setup` carries this `spec`).
+
   Raises:
     ConfigError: the env or the trainer refuses the config (e.g. sizes that do not divide).
   """
+  key = _setup_key(spec)
+  if key in _SETUPS:
+    _SETUPS.move_to_end(key)
+    return dataclasses.replace(_SETUPS[key], spec=spec)
   module, _ = algo_module(spec.algo)
   train_env = make_env(spec.env)
   try:
@@ -233,8 +294,12 @@ def make_setup(spec: RunSpec) -> Setup:
   if spec.options.get("seeds"):  # a population: N runs in one program
     members = tuple(range(spec.agent.seed, spec.agent.seed + int(spec.options["seeds"])))
     trainer = population.make_population(trainer, members)
-  return Setup(spec=spec, train_env=train_env, eval_env=loop.full_length_env(train_env),
-               trainer=trainer, members=members)
+  setup = Setup(spec=spec, train_env=train_env, eval_env=loop.full_length_env(train_env),
+                trainer=trainer, members=members)
+  _SETUPS[key] = setup
+  while len(_SETUPS) > SETUP_CACHE_SIZE:
+    _SETUPS.popitem(last=False)
+  return setup
 
 
 def initial_state(setup: Setup) -> Any:
@@ -245,7 +310,9 @@ def initial_state(setup: Setup) -> Any:
   from sea_jax.agents import parallel
 
   rng = np.asarray(jax.random.PRNGKey(setup.spec.agent.seed))
-  return jax.jit(lambda r: parallel.strip_weak_types(setup.trainer.init(r)))(rng)
+  init = setup.program("init", lambda: jax.jit(
+      lambda r: parallel.strip_weak_types(setup.trainer.init(r))))
+  return init(rng)
 
 
 def restore_state(setup: Setup, run_dir: os.PathLike | str, chunk: Optional[int] = None,
@@ -453,10 +520,7 @@ class TrainSession:
     spec = self.spec
     ckpt_every = spec.options.get("checkpoint_every")
     episodes, seed = eval_schedule(spec)
-    evaluate_fn = loop.task_spec_evaluation(setup.eval_env, setup.trainer.make_policy, episodes,
-                                            seed, setup.trainer.policy_env)
-    if setup.members is not None:  # every member on the same episodes, in one program
-      evaluate_fn = population.vmap_evaluation(evaluate_fn)
+    evaluate_fn = setup.evaluate_fn(episodes, seed)
     reporter = Reporter(self.console, spec.agent.num_timesteps, steps)
     writer = None
     saved = {"chunk": chunk, "metrics_size": runs.metrics_size(run_dir)}
