@@ -8,6 +8,7 @@ on 4 envs with tiny networks, short training episodes and the `fused` physics ba
 use the task's full 500-step episodes (TASK_SPEC), but only 4 of them.
 """
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -534,3 +535,34 @@ def test_metrics_log_survives_a_torn_last_line(tmp_path):
   assert runs.read_metrics(tmp_path) == [{"chunk": 1, "x": 0.5}, {"chunk": 2, "x": None}]
   runs.truncate_metrics(tmp_path, 1)
   assert runs.read_metrics(tmp_path) == [{"chunk": 1, "x": 0.5}]
+
+
+def test_a_later_command_in_the_process_reuses_the_setup_and_its_programs(ddpg_run, tmp_path):
+  # make_setup keeps the last setups: the same run config gives the same trainer and programs
+  # (JAX then runs the compiled programs again without tracing them), with the caller's spec.
+  spec = session.load_spec(ddpg_run)
+  first = session.make_setup(spec)
+  calls = []
+  program = first.program("probe", lambda: calls.append(1) or (lambda: 7))
+  again = session.make_setup(dataclasses.replace(spec, options={**spec.options,
+                                                                "tensorboard": True}))
+  assert again.trainer is first.trainer and again.programs is first.programs
+  assert again.spec.options["tensorboard"] and again.program("probe", list) is program
+  assert calls == [1]
+  # Another agent config, another setup.
+  other = dataclasses.replace(spec, agent=dataclasses.replace(spec.agent, tau=0.5))
+  assert session.make_setup(other).trainer is not first.trainer
+  # A file the agent reads (a demonstration) is part of the key: a changed file, a new setup.
+  from sea_jax.agents import demo_dpg
+  from sea_jax.envs import demonstration
+  demo = tmp_path / "demo.npz"
+  shutil.copy(demonstration.default_path("reach-payload"), demo)
+  demo_spec = session.RunSpec(algo="demo-dpg", env=spec.env,
+                              agent=demo_dpg.DemoDPGConfig(num_envs=8, demo=str(demo)),
+                              options=dict(session.RUN_OPTIONS))
+  a = session.make_setup(demo_spec)
+  assert session.make_setup(demo_spec).trainer is a.trainer
+  os.utime(demo, ns=(0, 0))
+  assert session.make_setup(demo_spec).trainer is not a.trainer
+  session.forget_setups()
+  assert session.make_setup(spec).trainer is not first.trainer
