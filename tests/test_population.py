@@ -25,13 +25,20 @@ def _max_difference(a, b) -> float:
              if np.size(x) else 0.0 for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
+SWEEP = {"entropy_cost": (0.05, 1e-3)}
+"""Members (seed 2, 0.05), (seed 5, 0.05), (seed 2, 1e-3), (seed 5, 1e-3): member 1 is the run
+alone (seed 5 with entropy_cost 0.05), member 3 the same seed with the config's 1e-3."""
+
+
 @pytest.fixture(scope="module")
 def runs():
-  """Seed 5 alone, and a population of seeds (2, 5) through the same host loop."""
-  config = ppo.PPOConfig(**TINY_PPO, seed=5)
-  trainer = ppo.make_trainer(config, cheap_env())
+  """Seed 5 alone with entropy_cost 0.05, and a population of seeds (2, 5) times entropy costs
+  (0.05, 1e-3) from the config's 1e-3, through the same host loop."""
+  env = cheap_env()
+  trainer = ppo.make_trainer(ppo.PPOConfig(**TINY_PPO, seed=5, entropy_cost=0.05), env)
   alone, alone_metrics = loop.run_chunks(trainer)
-  pop = population.make_population(trainer, (2, 5))
+  pop = population.make_population(ppo.make_trainer(ppo.PPOConfig(**TINY_PPO, seed=5), env),
+                                   (2, 5), SWEEP)
   together, pop_metrics = loop.run_chunks(pop)
   return trainer, pop, alone, alone_metrics, together, pop_metrics
 
@@ -53,25 +60,29 @@ def test_a_member_is_the_run_alone_up_to_float32_rounding(runs):
       np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-5)
   with pytest.raises(ValueError, match="seeds"):  # checked before anything is built
     population.make_population(trainer, (1, 1))
-  # Member 0 (seed 2) is another run, not a copy.
+  # Member 0 (seed 2) is another run, not a copy; member 3 (seed 5, the config's entropy cost)
+  # too: the swept setting is what the members differ in.
   assert _max_difference(population.member(together, 0), alone) > 1e-2
+  assert _max_difference(population.member(together, 3), alone) > 1e-3
+  assert [float(population.member(together, i).hparams["entropy_cost"]) for i in range(4)] == [
+      pytest.approx(v) for v in (0.05, 0.05, 1e-3, 1e-3)]
   # Its metrics under member/1/..., the medians under the plain names.
   mine = population.member_metrics(pop_metrics, 1)
-  for name in ("train/policy_loss", "eval/episode_reward", "eval/final_error_median"):
+  for name in ("train/policy_loss", "train/entropy_loss", "eval/episode_reward",
+               "eval/final_error_median"):
     assert mine[name] == pytest.approx(alone_metrics[name], rel=1e-3, abs=1e-5)
-  other = population.member_metrics(pop_metrics, 0)
+  members = [population.member_metrics(pop_metrics, i) for i in range(4)]
   assert pop_metrics["eval/final_error_median"] == pytest.approx(
-      np.median([mine["eval/final_error_median"], other["eval/final_error_median"]]), rel=1e-6)
+      np.median([m["eval/final_error_median"] for m in members]), rel=1e-6)
   best = int(pop_metrics["population/best_member"])
-  assert best in (0, 1)
-  assert population.member_metrics(pop_metrics, best)["eval/success_rate"] == max(
-      mine["eval/success_rate"], other["eval/success_rate"])
+  assert best in range(4)
+  assert members[best]["eval/success_rate"] == max(m["eval/success_rate"] for m in members)
 
 
 def test_member_policies_act_as_the_run_alone(runs):
   trainer, pop, alone, _, together, _ = runs
   params = pop.policy_params(together)
-  assert {np.shape(x)[0] for x in jax.tree.leaves(params)} == {2}
+  assert {np.shape(x)[0] for x in jax.tree.leaves(params)} == {4}
   obs = np.linspace(-1, 1, 3 * 22, dtype=np.float32).reshape(3, 22)
   a_alone, _ = trainer.make_policy(trainer.policy_params(alone))(obs, jax.random.PRNGKey(0))
   a_member, _ = pop.make_policy(population.member(params, 1))(obs, jax.random.PRNGKey(0))
@@ -88,6 +99,31 @@ def test_summaries_and_the_best_member():
   assert int(out["population/solved_members"]) == 2
   assert population.member_metrics({"member/1/a": 1.0, "member/11/a": 2.0, "a": 3.0}, 1) == {
       "a": 1.0}
+
+
+def test_the_member_grid_is_every_setting_with_every_seed():
+  grid = population.member_grid((3, 4), {"learning_rate": (1e-3, 1e-2), "entropy_cost": (0.0,)})
+  assert [(m.seed, m.hyperparams) for m in grid] == [
+      (3, {"learning_rate": 1e-3, "entropy_cost": 0.0}),
+      (4, {"learning_rate": 1e-3, "entropy_cost": 0.0}),
+      (3, {"learning_rate": 1e-2, "entropy_cost": 0.0}),
+      (4, {"learning_rate": 1e-2, "entropy_cost": 0.0})]
+  assert grid[2].describe() == "seed 3, learning_rate=0.01, entropy_cost=0"
+  assert [m.seed for m in population.member_grid((7, 8))] == [7, 8]  # no sweep: the seeds
+
+
+@pytest.mark.parametrize("sweep, message", [
+    ({"tau": (0.1,)}, r"^sweep: got field 'tau', sweepable: learning_rate, entropy_cost"),
+    ({"entropy_cost": ()}, r"^sweep: entropy_cost: got \(\), expected distinct finite"),
+    ({"entropy_cost": (0.1, 0.1)}, r"^sweep: entropy_cost: got \(0.1, 0.1\), expected distinct"),
+    ({"entropy_cost": (float("nan"),)}, r"^sweep: entropy_cost: got \(nan,\), expected"),
+    ({"entropy_cost": ("x",)}, r"^sweep: entropy_cost: got \('x',\), expected"),
+    ({"discounting": (0.9, 1.5)}, r"^sweep: discounting: got 1.5, must be a finite number in"),
+])
+def test_bad_sweeps_are_refused_in_one_line(sweep, message):
+  trainer = ppo.make_trainer(ppo.PPOConfig(**TINY_PPO), cheap_env())  # nothing compiled
+  with pytest.raises(ValueError, match=message):
+    population.make_population(trainer, (0,), sweep)
 
 
 @pytest.mark.parametrize("seeds", [(), (1, 1), (-1,), (0.5,), "01", (True,), None])
@@ -107,7 +143,8 @@ CLI_PPO = ["train", "--algo", "ppo", "--task", "seed", "--env.backend", "fused",
            "--ppo.num-minibatches", "2", "--ppo.unroll-length", "5",
            "--ppo.iterations-per-chunk", "2", "--ppo.action-repeat", "1",
            "--ppo.policy-hidden-sizes", "8", "--ppo.value-hidden-sizes", "8",
-           "--ppo.eval-every", "2", "--eval-episodes", "4", "--seeds", "2", "--ppo.seed", "4"]
+           "--ppo.eval-every", "2", "--eval-episodes", "4", "--seeds", "2", "--ppo.seed", "4",
+           "--sweep", "entropy_cost=1e-3,0.02"]
 
 
 _cli = workers.run_cli  # `cli.main(argv)` in-process: `(exit code, stdout, stderr)`
@@ -124,24 +161,29 @@ def test_the_cli_trains_resumes_and_evaluates_a_population(tmp_path, capsys):
   from sea_jax.app import runs, session
   code, out, err = _cli([*CLI_PPO, "--runs-dir", tmp_path, "--name", "pop"], capsys)
   assert code == 0, err
-  assert "median of 2 members" in out
+  assert "median of 4 members" in out
   run = tmp_path / "pop"
-  assert json.loads((run / "config.json").read_text())["run"]["seeds"] == 2
+  stored = json.loads((run / "config.json").read_text())["run"]
+  assert stored["seeds"] == 2 and stored["sweep"] == {"entropy_cost": [1e-3, 0.02]}
   rows = _rows(run)
   assert [r["chunk"] for r in rows] == [1, 2, 3, 4]
   last = rows[-1]
-  for i in (0, 1):
+  for i in range(4):
     assert 0.0 <= last[f"member/{i}/eval/success_rate"] <= 1.0
     assert np.isfinite(last[f"member/{i}/train/policy_loss"])
   assert last["member/0/train/policy_loss"] != last["member/1/train/policy_loss"]  # two seeds
-  assert last["population/best_member"] in (0.0, 1.0)
-  # The state holds both members; the checkpoint's meta names the best.
+  # Seed 4 with entropy cost 1e-3 and with 0.02: the entropy term is the weight's.
+  assert last["member/2/train/entropy_loss"] / last["member/0/train/entropy_loss"] > 5
+  assert last["population/best_member"] in (0.0, 1.0, 2.0, 3.0)
+  # The state holds the members; the checkpoint's meta names the best.
   spec = session.load_spec(run)
   setup = session.make_setup(spec)
-  assert setup.members == (4, 5)
+  assert [(m.seed, m.hyperparams) for m in setup.members] == [
+      (4, {"entropy_cost": 1e-3}), (5, {"entropy_cost": 1e-3}), (4, {"entropy_cost": 0.02}),
+      (5, {"entropy_cost": 0.02})]
   state, meta = session.restore_state(setup, run)
   assert meta["best_member"] == int(last["population/best_member"])
-  assert {np.shape(x)[0] for x in jax.tree.leaves(setup.policy_params(state))} == {2}
+  assert {np.shape(x)[0] for x in jax.tree.leaves(setup.policy_params(state))} == {4}
   # A resumed population continues exactly.
   code, _, err = _cli([*CLI_PPO, "--runs-dir", tmp_path, "--name", "pop2", "--max-chunks", 2],
                       capsys)
@@ -152,27 +194,36 @@ def test_the_cli_trains_resumes_and_evaluates_a_population(tmp_path, capsys):
   # --seeds is the run's: a resume may not change it.
   code, _, err = _cli(["train", "--resume", run, "--seeds", "3"], capsys)
   assert code == 2 and "--seeds 3 contradicts the run" in err
+  code, _, err = _cli(["train", "--resume", run, "--sweep", "entropy_cost=1e-3"], capsys)
+  assert code == 2 and "--sweep entropy_cost=0.001 contradicts the run" in err
+  assert "trained with entropy_cost=0.001,0.02" in err
   # eval: the best member by default, another by --member, one that does not exist refused.
   code, out, err = _cli(["eval", run, "--episodes", 4], capsys)
   assert code == 0, err
   summary = json.loads((run / "eval" / "summary.json").read_text())
-  assert summary["member"] == {"index": meta["best_member"], "members": 2,
-                               "seed": 4 + meta["best_member"]}
+  best = setup.members[meta["best_member"]]
+  assert summary["member"] == {"index": meta["best_member"], "members": 4, "seed": best.seed,
+                               "hyperparams": best.hyperparams}
   assert summary["learned"]["success_rate"] == last[
       f"member/{meta['best_member']}/eval/success_rate"]
-  code, out, err = _cli(["eval", run, "--episodes", 4, "--member", 1 - meta["best_member"],
+  other = (meta["best_member"] + 1) % 4
+  code, out, err = _cli(["eval", run, "--episodes", 4, "--member", other,
                          "--out", tmp_path / "other"], capsys)
   assert code == 0, err
-  assert json.loads((tmp_path / "other" / "summary.json").read_text())["member"]["index"] == (
-      1 - meta["best_member"])
+  assert json.loads((tmp_path / "other" / "summary.json").read_text())["member"]["index"] == other
   before = (run / "eval" / "summary.json").read_bytes()
-  code, _, err = _cli(["eval", run, "--member", 2], capsys)
-  assert code == 2 and "--member: got 2" in err and "2 members (0-1)" in err
+  code, _, err = _cli(["eval", run, "--member", 4], capsys)
+  assert code == 2 and "--member: got 4" in err and "4 members (0-3)" in err
   assert (run / "eval" / "summary.json").read_bytes() == before  # nothing lost
   # Bad --seeds values: one line, exit 2, no run directory.
   for bad in ("0", "-2", "x"):
-    code, _, err = _cli([*CLI_PPO[:-4], "--seeds", bad, "--runs-dir", tmp_path, "--name",
+    code, _, err = _cli([*CLI_PPO[:-6], "--seeds", bad, "--runs-dir", tmp_path, "--name",
                          "bad"], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "seeds" in err, err
+  # Bad --sweep items and fields: one line, exit 2, no run directory.
+  for bad in ("entropy_cost", "entropy_cost=x", "tau=0.1", "discounting=0.5,1.5"):
+    code, _, err = _cli([*CLI_PPO[:-2], "--sweep", bad, "--runs-dir", tmp_path, "--name",
+                         "bad"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--sweep" in err, err
   assert not (tmp_path / "bad").exists()
   del runs

@@ -376,6 +376,7 @@ class Agent(NamedTuple):
     policy_env: `policy_env(env, params) -> env` where the policy acts in another env than the
       task's (`loop.Trainer.policy_env`); default the task's env itself.
     nominal: the controller the agent builds on, with nothing learned (`loop.Trainer.nominal`).
+    hyperparams, set_hyperparams: the settings that are state (`loop.Trainer.hyperparams`).
   """
 
   init: Callable[[jax.Array], Any]
@@ -387,6 +388,8 @@ class Agent(NamedTuple):
   env_steps_per_step: int
   policy_env: Callable[[Env, Any], Env] = loop.same_env
   nominal: Optional[loop.Nominal] = None
+  hyperparams: tuple[str, ...] = ()
+  set_hyperparams: Optional[Callable[[Any, Any], Any]] = None
 
 
 def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Trainer:
@@ -442,7 +445,8 @@ def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Train
   return loop.Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=agent.make_policy,
                       policy_params=policy_params, evaluate_params=evaluate_params,
                       env_steps=env_steps, mesh=layout.mesh, config=config,
-                      policy_env=agent.policy_env, nominal=agent.nominal)
+                      policy_env=agent.policy_env, nominal=agent.nominal,
+                      hyperparams=agent.hyperparams, set_hyperparams=agent.set_hyperparams)
 
 
 def train(

@@ -87,6 +87,11 @@ class Trainer(NamedTuple):
       `sea-jax eval`, `render` and the benchmarks run the policy in it.
     nominal: the controller the learner builds on, with nothing learned (`Nominal`); None for
       a learner from scratch. `sea-jax eval` and `render` show it beside the learned policy.
+    hyperparams: the names of the settings that are values of the state rather than constants
+      of the program (a population's members may differ in them: `population.make_population`'s
+      `sweep`); empty for an agent without any.
+    set_hyperparams: `set_hyperparams(state, {name: value}) -> state` for those names
+      (jittable); None where `hyperparams` is empty.
   """
 
   init: Callable[[jax.Array], Any]
@@ -100,6 +105,8 @@ class Trainer(NamedTuple):
   config: Any
   policy_env: Callable[[Env, Any], Env] = same_env
   nominal: Optional[Nominal] = None
+  hyperparams: tuple[str, ...] = ()
+  set_hyperparams: Optional[Callable[[Any, Mapping[str, Any]], Any]] = None
 
 
 def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:

@@ -26,13 +26,26 @@ Equality with the run alone: same keys, same env steps, same episodes; the float
 agrees to rounding, not bitwise, on XLA:CPU (a batched reduction or product may sum in another
 order than the unbatched one; `tests/test_population.py` measures it).
 
-Not yet: sweeps over hyperparameters. The agents' learning rates, entropy costs and discounts
-are Python constants of their programs, so members that differ in them are different programs;
-a sweep in one program needs them as traced state (e.g. `optax.inject_hyperparams`) first.
+Sweeps: where an agent keeps settings in its state rather than as constants of its program
+(`Trainer.hyperparams`: PPO's learning rate, entropy cost, discount, GAE lambda, clip range,
+value-loss weight and reward scale), members may differ in them:
+
+    pop = population.make_population(trainer, seeds=(0, 1),
+                                     sweep={"entropy_cost": (1e-3, 1e-2)})   # 4 members
+    population.member_grid((0, 1), {"entropy_cost": (1e-3, 1e-2)})[3]
+    # Member(seed=1, hyperparams={'entropy_cost': 0.01})
+
+Every setting of the sweep (the product of its values, in the order given) runs with every seed;
+a member starts as the run alone with that seed and its settings in place of the config's.
+Settings that change shapes (network widths, envs) or the program (objectives, schedules) are
+not sweepable in one program.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
+import math
 from typing import Any, Mapping, Optional, Sequence
 
 import jax
@@ -116,27 +129,94 @@ def check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:
   return tuple(int(s) for s in items)
 
 
-def make_population(trainer: loop.Trainer, seeds: Sequence[int]) -> loop.Trainer:
-  """A `loop.Trainer` whose state is the members' states side by side (see the module doc).
+@dataclasses.dataclass(frozen=True)
+class Member:
+  """One run of a population: its seed and the settings it has in place of the config's."""
 
-  `init(rng)` ignores `rng`: the members start from their seeds' keys. `make_policy`,
-  `policy_env` and `nominal` are a member's (`member(params, i)` selects one from
-  `policy_params(state)`, which holds all of them); `env_steps` is the trainer's, which reads
-  the first member's counter of a stacked state (all members step alike); `config` is the
-  trainer's.
+  seed: int
+  hyperparams: dict[str, float] = dataclasses.field(default_factory=dict)
+
+  def describe(self) -> str:
+    """`seed 3, entropy_cost=0.01`."""
+    return ", ".join([f"seed {self.seed}"] + [f"{k}={v:g}" for k, v in self.hyperparams.items()])
+
+
+def check_sweep(sweep: Optional[Mapping[str, Sequence[float]]], names: Sequence[str]
+                ) -> dict[str, tuple[float, ...]]:
+  """A sweep: each field one of `names` (the trainer's `hyperparams`), with distinct finite
+  values (at least one each).
 
   Raises:
-    ValueError: bad `seeds` (`check_seeds`).
+    ValueError: one line naming the bad field or value and what is allowed.
+  """
+  if not sweep:
+    return {}
+  out = {}
+  for name, values in dict(sweep).items():
+    if name not in names:
+      allowed = ", ".join(names) if names else "none (this agent keeps no setting in its state)"
+      raise ValueError(f"sweep: got field {name!r}, sweepable: {allowed}")
+    items = tuple(values) if isinstance(values, (list, tuple, np.ndarray)) else ()
+    if (not items or not all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool)
+                             and math.isfinite(float(v)) for v in items)
+        or len(set(float(v) for v in items)) != len(items)):
+      raise ValueError(f"sweep: {name}: got {values!r}, expected distinct finite numbers "
+                       "(at least one), e.g. (1e-3, 3e-3)")
+    out[name] = tuple(float(v) for v in items)
+  return out
+
+
+def member_grid(seeds: Sequence[int], sweep: Optional[Mapping[str, Sequence[float]]] = None,
+                names: Optional[Sequence[str]] = None) -> tuple[Member, ...]:
+  """The members of a population: every setting of `sweep` (the product of its fields'
+  values, the first field slowest) with every seed; without a sweep, one member per seed.
+
+  Raises:
+    ValueError: bad `seeds` (`check_seeds`) or `sweep` (`check_sweep` against `names`, the
+      trainer's `hyperparams`; default: the sweep's own fields).
   """
   seeds = check_seeds(seeds)
+  sweep = check_sweep(sweep, tuple(sweep or ()) if names is None else names)
+  settings = [dict(zip(sweep, values)) for values in itertools.product(*sweep.values())]
+  return tuple(Member(seed, setting) for setting in settings for seed in seeds)
+
+
+def make_population(trainer: loop.Trainer, seeds: Sequence[int],
+                    sweep: Optional[Mapping[str, Sequence[float]]] = None) -> loop.Trainer:
+  """A `loop.Trainer` whose state is the members' states side by side (see the module doc).
+
+  `init(rng)` ignores `rng`: the members start from their seeds' keys, with their settings of
+  `sweep` (`member_grid`; `trainer.set_hyperparams`). `make_policy`, `policy_env` and `nominal`
+  are a member's (`member(params, i)` selects one from `policy_params(state)`, which holds all
+  of them); `env_steps` is the trainer's, which reads the first member's counter of a stacked
+  state (all members step alike); `config` is the trainer's.
+
+  Raises:
+    ValueError: bad `seeds` (`check_seeds`) or `sweep` (`check_sweep`).
+  """
+  members = member_grid(seeds, sweep, trainer.hyperparams)
+  if dataclasses.is_dataclass(trainer.config):  # each setting as the config would take it
+    for m in members[::len(set(m.seed for m in members))]:
+      try:
+        dataclasses.replace(trainer.config, **m.hyperparams)
+      except ValueError as e:
+        raise ValueError(f"sweep: {e}") from None
+  seeds = tuple(m.seed for m in members)
   keys = member_keys(seeds)
-  init_all = jax.vmap(trainer.init)
+  values = {name: jnp.asarray([m.hyperparams[name] for m in members], jnp.float32)
+            for name in members[0].hyperparams}
   chunk_all = jax.vmap(trainer.chunk)
   evaluate_params = vmap_evaluation(trainer.evaluate_params)
 
+  def init_one(key, setting):
+    state = trainer.init(key)
+    return trainer.set_hyperparams(state, setting) if setting else state
+
+  init_all = jax.vmap(init_one)
+
   def init(rng: Optional[jax.Array] = None):
     del rng  # the members' own keys
-    return init_all(keys)
+    return init_all(keys, values)
 
   def chunk(state):
     state, metrics = chunk_all(state)
@@ -159,14 +239,16 @@ def make_population(trainer: loop.Trainer, seeds: Sequence[int]) -> loop.Trainer
   return loop.Trainer(init=init, chunk=chunk, evaluate=evaluate, make_policy=trainer.make_policy,
                       policy_params=policy_params, evaluate_params=evaluate_params,
                       env_steps=trainer.env_steps, mesh=trainer.mesh, config=trainer.config,
-                      policy_env=trainer.policy_env, nominal=trainer.nominal)
+                      policy_env=trainer.policy_env, nominal=trainer.nominal,
+                      hyperparams=trainer.hyperparams)
 
 
 def train(make_trainer, config, env, seeds: Sequence[int],
           progress_fn: Optional[loop.ProgressFn] = None, eval_env=None,
+          sweep: Optional[Mapping[str, Sequence[float]]] = None,
           ) -> tuple[Any, Any, dict[str, float]]:
-  """Trains a population of `config` on `env`, one member per seed, in one program: the agents'
-  `train` (`base.train`) for many seeds at once.
+  """Trains a population of `config` on `env`, one member per seed (and setting of `sweep`), in
+  one program: the agents' `train` (`base.train`) for many seeds at once.
 
   Not pure: runs chunks on the devices and calls `progress_fn(env_steps, metrics)` on the host
   between them (metrics as `make_population` names them).
@@ -175,6 +257,6 @@ def train(make_trainer, config, env, seeds: Sequence[int],
     `(make_policy, params, metrics)`: a member's `make_policy`, the members' policy parameters
     stacked (numpy; `member(params, i)`), and the last chunk's and evaluation's metrics.
   """
-  pop = make_population(make_trainer(config, env, eval_env), seeds)
+  pop = make_population(make_trainer(config, env, eval_env), seeds, sweep)
   state, metrics = loop.run_chunks(pop, progress_fn=progress_fn)
   return pop.make_policy, pop.policy_params(state), metrics

@@ -246,6 +246,9 @@ class TrainState:
     rng: `[2]` key of the run.
     kl_beta: `[]` float32 beta of the KL-penalty objective (its initial value, unused, under
       the clipped one).
+    hparams: the loss's weights of `HYPERPARAMS` as `[]` float32 values (the config's at
+      `init`; `set_hyperparams` gives a population's members their own, `sea-jax train
+      --sweep`). The learning rate is the optimizer's (`opt_state`, `inject_hyperparams`).
     iterations: `[]` int32 training iterations done (env steps: times
       `config.env_steps_per_iteration`).
   """
@@ -256,14 +259,53 @@ class TrainState:
   env_state: EnvState
   rng: jax.Array
   kl_beta: jax.Array
+  hparams: dict[str, jax.Array]
   iterations: jax.Array
+
+
+HYPERPARAMS = ("learning_rate", "entropy_cost", "discounting", "gae_lambda", "clipping_epsilon",
+               "vf_loss_coefficient", "reward_scaling")
+"""The settings that are values of the state, not constants of the program: a population's
+members may differ in them (`population.make_population(..., sweep=...)`). Under
+`learning_rate_schedule='adaptive_kl'` the learning rate is the schedule's initial one."""
+_LOSS_NAMES = {"entropy_cost": "entropy_cost", "discounting": "discounting",
+               "gae_lambda": "gae_lambda", "clipping_epsilon": "clipping_epsilon",
+               "vf_loss_coefficient": "vf_coefficient", "reward_scaling": "reward_scaling"}
+"""`compute_ppo_loss`'s argument of each loss weight in `HYPERPARAMS`."""
+
+
+def _adam_state(opt_state: optax.OptState) -> Any:
+  """The `inject_hyperparams` state of `make_optimizer`'s Adam (last in the chain)."""
+  return opt_state if hasattr(opt_state, "hyperparams") else opt_state[-1]
+
+
+def set_hyperparams(ts: TrainState, values: dict[str, Any]) -> TrainState:
+  """`ts` with some of `HYPERPARAMS` replaced (jittable, vmappable: a population's members'
+  `init` calls it with their own values).
+
+  Raises:
+    ValueError: a name not in `HYPERPARAMS`.
+  """
+  unknown = sorted(set(values) - set(HYPERPARAMS))
+  if unknown:
+    raise ValueError(f"hyperparameters: got {unknown}, PPO's are {', '.join(HYPERPARAMS)}")
+  hparams = dict(ts.hparams)
+  opt_state = ts.opt_state
+  for name, value in values.items():
+    value = jnp.asarray(value, jnp.float32)
+    if name == "learning_rate":
+      opt_state = jax.tree.map(lambda x: x, opt_state)  # a copy: the caller's stays as it was
+      _adam_state(opt_state).hyperparams["learning_rate"] = value
+    else:
+      hparams[name] = value
+  return ts.replace(hparams=hparams, opt_state=opt_state)
 
 
 def _state_specs() -> TrainState:
   """Partition specs of `TrainState` (a pytree prefix): what is sharded along `AXIS`."""
   rep = P()
   return TrainState(params=rep, opt_state=rep, normalizer=rep, env_state=P(AXIS), rng=rep,
-                    kl_beta=rep, iterations=rep)
+                    kl_beta=rep, hparams=rep, iterations=rep)
 
 
 # --------------------------------------------------------------------------------------------
@@ -297,12 +339,10 @@ def make_network_factory(config: PPOConfig) -> Callable[..., ppo_networks.PPONet
 
 
 def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
-  """Adam, after clipping the global gradient norm (as Brax's `ppo.train` with max_grad_norm);
-  with its step size in the state (`inject_hyperparams`) for the 'adaptive_kl' schedule."""
-  if config.learning_rate_schedule == "adaptive_kl":
-    adam = optax.inject_hyperparams(optax.adam)(learning_rate=config.learning_rate)
-  else:
-    adam = optax.adam(config.learning_rate)
+  """Adam, after clipping the global gradient norm (as Brax's `ppo.train` with max_grad_norm),
+  with its step size in the state (`inject_hyperparams`): the 'adaptive_kl' schedule changes
+  it, and a population's members may start from their own (`set_hyperparams`)."""
+  adam = optax.inject_hyperparams(optax.adam)(learning_rate=config.learning_rate)
   if config.max_grad_norm is None:
     return adam
   return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
@@ -394,16 +434,15 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
   nets = make_networks(config, env.observation_size, env.action_size)
   inference_fn = ppo_networks.make_inference_fn(nets)
   optimizer = make_optimizer(config)
-  loss_settings = dict(
-      ppo_network=nets, entropy_cost=config.entropy_cost, discounting=config.discounting,
-      reward_scaling=config.reward_scaling, gae_lambda=config.gae_lambda,
-      clipping_epsilon=config.clipping_epsilon, normalize_advantage=config.normalize_advantage,
-      vf_coefficient=config.vf_loss_coefficient)
+  loss_settings = dict(ppo_network=nets, normalize_advantage=config.normalize_advantage)
   kl_penalty = config.objective == "kl_penalty"
-  if kl_penalty:
-    loss_fn = functools.partial(kl_penalty_loss, **loss_settings)
-  else:  # the beta argument is unused
-    loss_fn = lambda p, n, d, r, beta: ppo_losses.compute_ppo_loss(p, n, d, r, **loss_settings)
+
+  def loss_fn(p, n, d, r, beta, hparams):  # the weights are the state's (`TrainState.hparams`)
+    weights = {_LOSS_NAMES[k]: v for k, v in hparams.items()}
+    if kl_penalty:
+      return kl_penalty_loss(p, n, d, r, beta, **loss_settings, **weights)
+    return ppo_losses.compute_ppo_loss(p, n, d, r, **loss_settings, **weights)  # beta unused
+
   loss_and_pgrad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
   adaptive_kl = config.learning_rate_schedule == "adaptive_kl"
 
@@ -420,17 +459,20 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     return TrainState(params=params, opt_state=optimizer.init(params), normalizer=normalizer,
                       env_state=env_state, rng=k_run,
                       kl_beta=jnp.asarray(config.kl_beta, jnp.float32),
+                      hparams={k: jnp.asarray(getattr(config, k), jnp.float32)
+                               for k in _LOSS_NAMES},
                       iterations=jnp.zeros((), jnp.int32))
 
   # ---------------------------------------------------------------- one SGD pass
-  def sgd_pass(carry, rng, data, normalizer, beta):
+  def sgd_pass(carry, rng, data, normalizer, beta, hparams):
     opt_state, params = carry
     k_perm, k_loss = jax.random.split(rng)
 
     def minibatch_step(carry, inputs):
       opt_state, params = carry
       minibatch, key = inputs
-      (_, metrics), grads = loss_and_pgrad(params, normalizer, minibatch, key, beta)  # pmean'd
+      (_, metrics), grads = loss_and_pgrad(params, normalizer, minibatch, key, beta,
+                                           hparams)  # pmean'd
       if adaptive_kl:
         kl_mean = jax.lax.pmean(metrics["kl_mean"], AXIS)
         opt_state, metrics["learning_rate"] = ppo_optimizer.adaptive_kl_learning_rate(
@@ -466,7 +508,8 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
     keys = jax.random.split(base.device_rng(k_sgd), config.num_updates_per_batch)
     with jax.named_scope(profiling.UPDATE):
       (opt_state, params), loss_metrics = jax.lax.scan(
-          functools.partial(sgd_pass, data=data, normalizer=normalizer, beta=ts.kl_beta),
+          functools.partial(sgd_pass, data=data, normalizer=normalizer, beta=ts.kl_beta,
+                            hparams=ts.hparams),
           (ts.opt_state, ts.params), keys)
     if adaptive_kl:
       normalizer = update_normalizer(normalizer)
@@ -502,7 +545,8 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
   return base.build_trainer(config, layout, base.Agent(
       init=local_init, chunk=local_chunk, state_specs=_state_specs(),
       make_policy=networks.make_brax_policy(inference_fn), policy_params=policy_params,
-      steps=lambda ts: ts.iterations, env_steps_per_step=config.env_steps_per_iteration))
+      steps=lambda ts: ts.iterations, env_steps_per_step=config.env_steps_per_iteration,
+      hyperparams=HYPERPARAMS, set_hyperparams=set_hyperparams))
 
 
 # --------------------------------------------------------------------------------------------

@@ -75,6 +75,32 @@ RESUMABLE_CHANGES = ("agent.num_timesteps", "agent.stop_success_rate", "run.chec
 # --------------------------------------------------------------------------------------------
 
 
+def parse_sweep(items: Sequence[str]) -> Optional[dict[str, list[float]]]:
+  """`--sweep FIELD=V1,V2 ...` as the run option `sweep` (`{field: [values]}`); None for none.
+
+  Raises:
+    ValueError: one line naming the item that is not FIELD=V1,V2,... with numbers.
+  """
+  out: dict[str, list[float]] = {}
+  for item in items:
+    field, eq, text = str(item).partition("=")
+    field = field.strip().replace("-", "_")
+    try:
+      values = [float(v) for v in text.split(",")] if eq and field else None
+    except ValueError:
+      values = None
+    if not values or field in out:
+      raise ValueError(f"sweep: got {item!r}, expected FIELD=V1,V2,... with numbers, each "
+                       "field once (e.g. --sweep entropy_cost=1e-3,1e-2 learning_rate=3e-3,1e-2)")
+    out[field] = values
+  return out or None
+
+
+def format_sweep(sweep: Optional[dict[str, Sequence[float]]]) -> tuple[str, ...]:
+  """The `--sweep` items of a run option `sweep` (`parse_sweep`'s inverse)."""
+  return tuple(f"{k}={','.join(repr(float(v)) for v in vs)}" for k, vs in (sweep or {}).items())
+
+
 def _check_ints(obj: Any, spec: Sequence[tuple[str, int]]) -> None:
   for name, low in spec:
     v = getattr(obj, name)
@@ -128,16 +154,23 @@ class TrainOptions:
   from the seeds --<algo>.seed, +1, ...: metrics.jsonl has each member's (member/<i>/...) and
   the median under the plain names; the run stops at --<algo>.stop-success-rate when the median
   member reaches it; eval and render take the best member (or --member I). None: one run."""
+  sweep: tuple[str, ...] = ()
+  """Train a population over settings of the agent, FIELD=V1,V2,... (several fields: every
+  combination, each with every seed of --seeds), in one compiled program: PPO's learning_rate,
+  entropy_cost, discounting, gae_lambda, clipping_epsilon, vf_loss_coefficient, reward_scaling
+  (each member starts from --<algo>.<field> replaced by its value). Members as with --seeds;
+  eval's summary.json names the member's settings."""
 
   def __post_init__(self):
     _check_ints(self, (("checkpoint_every", 1), ("eval_episodes", 1), ("max_chunks", 1),
                        ("keep_checkpoints", 1), ("checkpoint", 0), ("seeds", 1)))
+    parse_sweep(self.sweep)
 
   def run_options(self) -> dict[str, Any]:
     """The options stored in the run's config (the others belong to one session only)."""
     return {"checkpoint_every": self.checkpoint_every, "keep_checkpoints": self.keep_checkpoints,
             "eval_episodes": self.eval_episodes, "tensorboard": self.tensorboard,
-            "seeds": self.seeds}
+            "seeds": self.seeds, "sweep": parse_sweep(self.sweep)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -520,6 +553,7 @@ def _spec_from_args(args: Any):
 def _args_from_spec(spec: Any, cls: type, resume: str) -> Any:
   """The parsed arguments that would reproduce `spec` (the defaults of a `--resume`)."""
   options = {k: v for k, v in spec.options.items() if k in TrainOptions().run_options()}
+  options["sweep"] = format_sweep(options.get("sweep"))
   return cls(algo=spec.algo, task=spec.task, env=_env_flags_class().from_config(spec.env),
              resume=resume, **{_algo_field(spec.algo): spec.agent}, **options)
 
@@ -598,6 +632,11 @@ def _check_resume(stored: Any, new: Any, resume: str) -> None:
   for name, old, value in runs.diff_configs(old_json, new_json):
     if name in RESUMABLE_CHANGES:
       continue
+    if name.startswith("run.sweep"):  # the whole sweep, as the flag takes it
+      show = lambda sweep: " ".join(format_sweep(sweep)) or "no sweep"
+      raise CliError(f"--sweep {show(new.options.get('sweep'))} contradicts the run {resume}, "
+                     f"which was trained with {show(stored.options.get('sweep'))}; a resumed run "
+                     "keeps its config (start a new run to change it)")
     flag = "--" + _flag_name(name, stored.algo)
     raise CliError(f"{flag} {_show(value)} contradicts the run {resume}, which was trained with "
                    f"{_show(old)}; a resumed run keeps its config (start a new run to change it)")

@@ -60,9 +60,9 @@ def load_policy(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
   """
   run_dir = runs.check_run_dir(run_dir)
   spec = session.load_spec(run_dir)
-  if member is not None and not spec.options.get("seeds"):
+  if member is not None and not (spec.options.get("seeds") or spec.options.get("sweep")):
     raise runs.RunError(f"--member {member}: the run {run_dir} is one run, not a population "
-                        "(sea-jax train --seeds N)")
+                        "(sea-jax train --seeds N / --sweep FIELD=V1,V2)")
   setup = session.make_setup(spec)
   if member is not None and not 0 <= member < len(setup.members):
     raise runs.RunError(f"--member: got {member}, the run {run_dir} has {len(setup.members)} "
@@ -188,8 +188,11 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
       "solve_rate": evaluation.SOLVE_RATE,
   }
   if loaded.member is not None:  # a population run: which member, from which seed
-    summary["member"] = {"index": loaded.member, "seed": loaded.setup.members[loaded.member],
+    chosen = loaded.setup.members[loaded.member]
+    summary["member"] = {"index": loaded.member, "seed": chosen.seed,
                          "members": len(loaded.setup.members)}
+    if chosen.hyperparams:  # a sweep: the member's own settings
+      summary["member"]["hyperparams"] = dict(chosen.hyperparams)
   records = {}
   for key, controller in columns.items():
     summary[key] = controller.evaluate(episodes).summary()

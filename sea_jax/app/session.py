@@ -52,7 +52,7 @@ stopped by `max_chunks` did what it was asked and exits with 0."""
 PROFILE_FILE = "profile.json"
 """`sea-jax train --profile`'s output in the run directory (`agents.profiling.breakdown`)."""
 RUN_OPTIONS = {"checkpoint_every": None, "keep_checkpoints": 2, "eval_episodes": None,
-               "tensorboard": False, "seeds": None}
+               "tensorboard": False, "seeds": None, "sweep": None}
 """The run options stored in `config.json` (`run`), with their defaults."""
 
 
@@ -188,8 +188,8 @@ class Setup:
     train_env: the env of training.
     eval_env: the task's full-length env (TASK_SPEC's evaluation, `loop.full_length_env`).
     trainer: the agent's `loop.Trainer` (for a population, `population.make_population`'s).
-    members: a population's seeds (run option `seeds`: N members from the agent's `seed`);
-      None for a single run.
+    members: a population's members (`population.Member`: run option `seeds`, N seeds from
+      the agent's `seed`, times the settings of run option `sweep`); None for a single run.
     programs: the setup's own functions for `jax.jit` (`program`), shared by every `Setup`
       that `make_setup` returns for the same envs and trainer.
   """
@@ -198,7 +198,7 @@ class Setup:
   train_env: env_lib.SeaEnv
   eval_env: env_lib.SeaEnv
   trainer: loop.Trainer
-  members: Optional[tuple[int, ...]] = None
+  members: Optional[tuple[population.Member, ...]] = None
   programs: dict[Any, Callable[..., Any]] = dataclasses.field(default_factory=dict, repr=False,
                                                               compare=False)
 
@@ -259,6 +259,7 @@ def _setup_key(spec: RunSpec) -> str:
       files.append([os.path.abspath(value), st.st_size, st.st_mtime_ns])
   return json.dumps({"algo": spec.algo, "env": runs.to_jsonable(spec.env),
                      "agent": runs.to_jsonable(spec.agent), "seeds": spec.options.get("seeds"),
+                     "sweep": spec.options.get("sweep"),
                      "devices": [str(d) for d in jax.devices()], "files": files},
                     sort_keys=True, default=str)
 
@@ -291,9 +292,14 @@ def make_setup(spec: RunSpec) -> Setup:
   except ValueError as e:
     raise ConfigError(f"--{spec.algo}: {e}") from None
   members = None
-  if spec.options.get("seeds"):  # a population: N runs in one program
-    members = tuple(range(spec.agent.seed, spec.agent.seed + int(spec.options["seeds"])))
-    trainer = population.make_population(trainer, members)
+  sweep = spec.options.get("sweep")
+  if spec.options.get("seeds") or sweep:  # a population: N runs in one program
+    seeds = tuple(range(spec.agent.seed, spec.agent.seed + int(spec.options.get("seeds") or 1)))
+    try:
+      members = population.member_grid(seeds, sweep, trainer.hyperparams)
+      trainer = population.make_population(trainer, seeds, sweep)
+    except ValueError as e:
+      raise ConfigError(f"--{e}") from None
   setup = Setup(spec=spec, train_env=train_env, eval_env=loop.full_length_env(train_env),
                 trainer=trainer, members=members)
   _SETUPS[key] = setup
@@ -455,8 +461,9 @@ class TrainSession:
     spec = self.spec
     setup = make_setup(spec)  # before any file is written
     if self.profile and setup.members is not None:
-      raise ConfigError("--profile times the chunk of one run; it cannot go with --seeds "
-                        f"{len(setup.members)} (profile one member's run instead)")
+      raise ConfigError("--profile times the chunk of one run; it cannot go with a population "
+                        f"of {len(setup.members)} (--seeds/--sweep; profile one member's run "
+                        "instead)")
     self._best_member = None
     t_start = time.monotonic()
     state = initial_state(setup)
@@ -642,8 +649,9 @@ class TrainSession:
     result = (f"success {100 * last_success:.1f}%" + (" (solved)" if solved else "")
               if last_success is not None else "not evaluated")
     if setup.members is not None and last_success is not None:
-      result += (f" (the median of {len(setup.members)} members; the best is member "
-                 f"{track.get('best_member')})")
+      best = track.get("best_member")
+      result += (f" (the median of {len(setup.members)} members; the best is member {best}"
+                 + (f": {setup.members[best].describe()}" if best is not None else "") + ")")
     self.console.print(f"done: {steps:,} env steps in {_duration(elapsed)}, {result}; "
                        f"checkpoint {where}")
     if self.profile:
