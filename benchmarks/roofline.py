@@ -60,6 +60,22 @@ def jaxpr_counts(fn, *args) -> dict[str, int]:
   return dict(counts)
 
 
+def entry_kernels(hlo_text: str) -> dict[str, int]:
+  """The instructions XLA:CPU runs one after another for one step (the optimized module's entry
+  computation, by opcode: each `fusion` is one loop over the batch, reading its operands from
+  and writing its result to memory)."""
+  counts: collections.Counter = collections.Counter()
+  entry = hlo_text[hlo_text.index("\nENTRY"):]
+  for line in entry.splitlines()[1:]:
+    if line.startswith("}"):
+      break
+    rhs = line.split(" = ", 1)[1] if " = " in line else ""
+    words = rhs.split("(", 1)[0].split()
+    if words and words[-1] not in ("parameter", "tuple", "get-tuple-element", "constant"):
+      counts[words[-1]] += 1
+  return dict(counts)
+
+
 def cpu_peak() -> dict:
   """fp32 peak of this CPU from its flags and clock (a stated estimate, not a measurement)."""
   flags, mhz = set(), None
@@ -70,11 +86,14 @@ def cpu_peak() -> dict:
       if line.startswith("cpu MHz") and mhz is None:
         mhz = float(line.split(":", 1)[1])
   lanes = 16 if "avx512f" in flags else 8 if "avx2" in flags else 4
-  fma_units = 2 if "avx512f" in flags else 1
+  # Two FMA pipes per core on AVX-512 Xeons and on AMD's Zen cores (AVX2, 256 bits), else one.
+  amd = any(line.startswith("vendor_id") and "AMD" in line for line in open("/proc/cpuinfo"))
+  fma_units = 2 if "avx512f" in flags or (amd and "fma" in flags) else 1
   cores = os.cpu_count()
   ghz = (mhz or 2000.0) / 1000
   return {"cores": cores, "fp32_lanes": lanes, "fma": "fma" in flags, "fma_units_assumed": fma_units,
-          "clock_ghz": ghz, "peak_gflops": cores * lanes * 2 * fma_units * ghz}
+          "clock_ghz": ghz, "clock_source": "cpuinfo" if mhz else "assumed (not reported)",
+          "peak_gflops": cores * lanes * 2 * fma_units * ghz}
 
 
 def memory_bandwidth(size_bytes: int = 1 << 30, repeats: int = 3) -> float:
@@ -96,8 +115,10 @@ def measure(num_envs: int, cfg) -> dict:
   d0 = fused.make_data(model)
   data = jax.vmap(lambda _: d0)(jnp.arange(num_envs))
   one_step = jax.jit(jax.vmap(fused.step, in_axes=(None, 0)))
-  cost = one_step.lower(model, data).compile().cost_analysis()
+  compiled = one_step.lower(model, data).compile()
+  cost = compiled.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  kernels = entry_kernels(compiled.as_text())
   counts = jaxpr_counts(fused.step, model, d0)
   arithmetic = sum(n * ARITHMETIC[p] for p, n in counts.items() if p in ARITHMETIC)
   transcendental = sum(n for p, n in counts.items() if p in TRANSCENDENTAL)
@@ -112,6 +133,7 @@ def measure(num_envs: int, cfg) -> dict:
       "jaxpr_arithmetic_per_env_step": arithmetic,
       "jaxpr_transcendentals_per_env_step": transcendental,
       "state_bytes_per_env": state_bytes,
+      "kernels_per_step": kernels,
       "measured_physics_steps_per_s": steps_per_s,
   }
 
@@ -134,8 +156,15 @@ def main(argv=None) -> int:
     # Memory: the state read and written once per step is the least traffic a step can have.
     intensity = flops / max(2 * r["state_bytes_per_env"], 1)
     bound = min(peak["peak_gflops"] * 1e9, intensity * bandwidth) / max(flops, 1)
+    # What XLA's program moves: every kernel reads its operands and writes its result, so the
+    # step's traffic is XLA's bytes accessed, not the state's (intermediates in memory).
+    xla_bound = min(peak["peak_gflops"] * 1e9 / max(flops, 1),
+                    bandwidth / max(r["xla_bytes_per_env_step"], 1))
     r.update({"flops_counted_per_env_step": flops, "arithmetic_intensity": intensity,
               "roofline_physics_steps_per_s": bound,
+              "xla_traffic_bound_physics_steps_per_s": xla_bound,
+              "achieved_bytes_per_s": r["measured_physics_steps_per_s"] * r[
+                  "xla_bytes_per_env_step"],
               "achieved_gflops": r["measured_physics_steps_per_s"] * flops / 1e9,
               "fraction_of_roofline": r["measured_physics_steps_per_s"] / bound})
     rows.append(r)
@@ -144,17 +173,21 @@ def main(argv=None) -> int:
          "note": "flops counted = XLA flops + 10 per transcendental (a sin/cos costs ~10-20 flops "
                  "in XLA:CPU's polynomial); the memory bound uses the state read and written once"}
   print(f"CPU: {peak['cores']} cores x {peak['fp32_lanes']} fp32 lanes x 2 (FMA) x "
-        f"{peak['fma_units_assumed']} FMA units x {peak['clock_ghz']:.2f} GHz = "
+        f"{peak['fma_units_assumed']} FMA units x {peak['clock_ghz']:.2f} GHz "
+        f"({peak['clock_source']}) = "
         f"{peak['peak_gflops']:.0f} GFLOP/s peak; memory copy {bandwidth / 1e9:.1f} GB/s")
   print("| envs | flops/env step (XLA) | transcendentals | bytes/env step (XLA) | state bytes | "
-        "roofline steps/s | measured steps/s | achieved GFLOP/s | of roofline |")
-  print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        "kernels/step | roofline steps/s (state traffic) | bound at XLA's traffic | measured "
+        "steps/s | achieved GFLOP/s | achieved GB/s | of roofline |")
+  print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
   for r in rows:
     print(f"| {r['num_envs']} | {r['xla_flops_per_env_step']:.0f} | "
           f"{r['xla_transcendentals_per_env_step']:.0f} | {r['xla_bytes_per_env_step']:.0f} | "
-          f"{r['state_bytes_per_env']} | {r['roofline_physics_steps_per_s'] / 1e6:.1f} M | "
+          f"{r['state_bytes_per_env']} | {sum(r['kernels_per_step'].values())} | "
+          f"{r['roofline_physics_steps_per_s'] / 1e6:.1f} M | "
+          f"{r['xla_traffic_bound_physics_steps_per_s'] / 1e6:.1f} M | "
           f"{r['measured_physics_steps_per_s'] / 1e6:.2f} M | {r['achieved_gflops']:.1f} | "
-          f"{100 * r['fraction_of_roofline']:.0f}% |")
+          f"{r['achieved_bytes_per_s'] / 1e9:.1f} | {100 * r['fraction_of_roofline']:.0f}% |")
   pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
   with open(args.out, "w") as f:
     json.dump(out, f, indent=1)
