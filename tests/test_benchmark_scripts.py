@@ -88,3 +88,23 @@ def test_sea_jax_bench_runs_the_real_script(tmp_path, results_untouched):
   rows = json.loads(out.read_text())["rows"]
   assert [(r["backend"], r["num_envs"]) for r in rows] == [("native", 8)]
   assert rows[0]["physics_steps_per_s"] > 0 and "SEA arm throughput" in res.stdout
+
+
+def test_roofline_counts_the_kernels_and_bounds_the_step_by_its_traffic(tmp_path, results_untouched):
+  # In-process: the counts and the bounds on a small batch (the timing itself is a short window).
+  sys.path.insert(0, str(BENCH))
+  import roofline
+  text = ("HloModule m\n\nfused { ... }\n\nENTRY %main (p: f32[4]) -> f32[4] {\n"
+          "  %p = f32[4]{0} parameter(0)\n  %f = f32[4]{0} fusion(%p), kind=kLoop\n"
+          "  %g = f32[4]{0} fusion(%f), kind=kLoop\n  %c = f32[4]{0} copy(%g)\n"
+          "  ROOT %t = (f32[4]{0}) tuple(%c)\n}\n")
+  assert roofline.entry_kernels(text) == {"fusion": 2, "copy": 1}
+  out = tmp_path / "roofline.json"
+  assert roofline.main(["--num-envs", "64", "--seconds", "0.05", "--out", str(out)]) == 0
+  [row] = json.loads(out.read_text())["rows"]
+  assert row["kernels_per_step"]["fusion"] > 10  # the step is many loops, not one
+  assert row["xla_bytes_per_env_step"] > 10 * row["state_bytes_per_env"]
+  assert row["xla_flops_per_env_step"] > 1000 and row["measured_physics_steps_per_s"] > 0
+  assert row["xla_traffic_bound_physics_steps_per_s"] < row["roofline_physics_steps_per_s"]
+  assert row["achieved_bytes_per_s"] == pytest.approx(
+      row["measured_physics_steps_per_s"] * row["xla_bytes_per_env_step"])
