@@ -89,6 +89,17 @@ def test_member_policies_act_as_the_run_alone(runs):
   np.testing.assert_allclose(a_member, a_alone, rtol=1e-4, atol=1e-5)
 
 
+def test_set_hyperparams_replaces_the_learning_rate_and_loss_weights_of_a_state(runs):
+  _, _, alone, _, _, _ = runs
+  changed = ppo.set_hyperparams(alone, {"learning_rate": 0.5, "discounting": 0.9})
+  lr = lambda ts: float(ppo._adam_state(ts.opt_state).hyperparams["learning_rate"])
+  assert lr(changed) == 0.5 and float(changed.hparams["discounting"]) == pytest.approx(0.9)
+  assert lr(alone) != 0.5 and float(alone.hparams["discounting"]) == pytest.approx(0.8)  # kept
+  assert float(changed.hparams["entropy_cost"]) == pytest.approx(0.05)  # the others as they were
+  with pytest.raises(ValueError, match=r"hyperparameters: got \['tau'\], PPO's are"):
+    ppo.set_hyperparams(alone, {"tau": 0.1})
+
+
 def test_summaries_and_the_best_member():
   stacked = {"eval/success_rate": np.array([0.5, 0.9, 0.9], np.float32),
              "eval/final_error_median": np.array([0.01, 0.03, 0.02], np.float32)}
