@@ -195,12 +195,13 @@ def make_population(trainer: loop.Trainer, seeds: Sequence[int],
     ValueError: bad `seeds` (`check_seeds`) or `sweep` (`check_sweep`).
   """
   members = member_grid(seeds, sweep, trainer.hyperparams)
-  if dataclasses.is_dataclass(trainer.config):  # each setting as the config would take it
-    for m in members[::len(set(m.seed for m in members))]:
-      try:
-        dataclasses.replace(trainer.config, **m.hyperparams)
-      except ValueError as e:
-        raise ValueError(f"sweep: {e}") from None
+  if dataclasses.is_dataclass(trainer.config):  # each value as the config would take it
+    for name, values in (sweep or {}).items():
+      for value in values:
+        try:
+          dataclasses.replace(trainer.config, **{name: value})
+        except ValueError as e:
+          raise ValueError(f"sweep: {e}") from None
   seeds = tuple(m.seed for m in members)
   keys = member_keys(seeds)
   values = {name: jnp.asarray([m.hyperparams[name] for m in members], jnp.float32)
