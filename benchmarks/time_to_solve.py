@@ -65,7 +65,7 @@ from typing import Any, Optional
 
 AGENTS = ("ppo", "sac", "ddpg", "td3")
 OPTIONAL_AGENTS = ("ppo_brax", "dmp", "demo_dpg", "demo_dpg_linear", "demo_dpg_no_demo_phase",
-                   "demo_dpg_learn_dmp", "ddpg_guided", "td3_guided")
+                   "demo_dpg_learn_dmp", "ddpg_guided", "td3_guided", "ddpg_mdgps")
 TASKS = ("seed", "reach", "reach-payload", "insert")
 DEFAULT_TASKS = ("seed", "reach")  # TASK_SPEC v2's tasks on request: --tasks reach-payload,insert
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
@@ -105,7 +105,8 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   mode, PPO holds each torque for 5 control steps instead of 20 (SAC's default target entropy
   follows the action mode by itself, `sac.default_target_entropy`). DDPG and TD3: the DDPG
   module's `SEA_SETTINGS`; `ddpg_guided` and `td3_guided` its `GUIDED_SETTINGS` (guided
-  exploration, `sea_jax.agents.guided`). The learning-from-demonstration rows
+  exploration, `sea_jax.agents.guided`), `ddpg_mdgps` its `MDGPS_SETTINGS` (the trust region around
+  the linearized actor, mirror-descent GPS). The learning-from-demonstration rows
   (`sea_jax.agents.demo_dpg`, in position mode, their policy acting in `demo_dpg.policy_env(config, env, params)`): `demo_dpg`
   its defaults (deep), `demo_dpg_linear` the linear variant, `demo_dpg_no_demo_phase` without
   the critic's demonstration phase, `demo_dpg_learn_dmp` with DMP updates, and `dmp` the DMP
@@ -130,18 +131,36 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
     config = sac.SACConfig(**long)
   else:
     from sea_jax.agents import ddpg
-    settings = ddpg.GUIDED_SETTINGS if agent.endswith("_guided") else ddpg.SEA_SETTINGS
+    settings = (ddpg.GUIDED_SETTINGS if agent.endswith("_guided") else
+                ddpg.MDGPS_SETTINGS if agent.endswith("_mdgps") else ddpg.SEA_SETTINGS)
     config = ddpg.DDPGConfig(**{**settings, "td3": agent.startswith("td3"), **long})
   if not overrides:
     return config
   # Sequences arrive as JSON lists from the driver; the configs take tuples.
   overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+  return _replace_fields(config, overrides)
+
+
+def _replace_fields(config, overrides: dict[str, Any], prefix: str = ""):
+  """`config` with `overrides` set; `a.b` names field `b` of the dataclass in field `a`."""
   fields = {f.name for f in dataclasses.fields(config)}
-  unknown = sorted(set(overrides) - fields)
-  if unknown:
-    raise ValueError(f"--set: {type(config).__name__} has no field {unknown[0]!r}; "
-                     f"its fields: {sorted(fields)}")
-  return dataclasses.replace(config, **overrides)
+  nested: dict[str, dict[str, Any]] = {}
+  flat = {}
+  for key, value in overrides.items():
+    head, dot, rest = key.partition(".")
+    if head not in fields:
+      raise ValueError(f"--set: {type(config).__name__} has no field {prefix + head!r}; "
+                       f"its fields: {sorted(fields)}")
+    if dot:
+      if not dataclasses.is_dataclass(getattr(config, head)):
+        raise ValueError(f"--set: {prefix + head!r} is not a dataclass, so {prefix + key!r} "
+                         f"names nothing")
+      nested.setdefault(head, {})[rest] = value
+    else:
+      flat[head] = value
+  for head, sub in nested.items():
+    flat[head] = _replace_fields(getattr(config, head), sub, f"{prefix}{head}.")
+  return dataclasses.replace(config, **flat)
 
 
 def parse_overrides(items: list[str]) -> dict[str, Any]:
@@ -151,7 +170,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
   out = {}
   for item in items:
     name, sep, text = item.partition("=")
-    if not sep or not name.isidentifier():
+    if not sep or not all(part.isidentifier() for part in name.split(".")):
       raise ValueError(f"--set: got {item!r}, expected FIELD=VALUE, e.g. num_envs=256")
     try:
       out[name] = ast.literal_eval(text)
@@ -163,7 +182,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 def agent_module(agent: str):
   import importlib
   name = {"ppo": "ppo", "ppo_brax": "ppo", "sac": "sac", "ddpg": "ddpg", "td3": "ddpg",
-          "ddpg_guided": "ddpg", "td3_guided": "ddpg", "dmp": "demo_dpg"}.get(
+          "ddpg_guided": "ddpg", "td3_guided": "ddpg", "ddpg_mdgps": "ddpg", "dmp": "demo_dpg"}.get(
               agent, "demo_dpg" if agent.startswith("demo_dpg") else None)
   return importlib.import_module(f"sea_jax.agents.{name}")
 

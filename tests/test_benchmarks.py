@@ -32,6 +32,13 @@ def test_overrides_parse_literals_and_reach_the_config(tts):
   # DDPG and TD3 start from SEA_SETTINGS, TD3 with its options on.
   td3 = tts.agent_config("td3", "seed", {"noise_std": 0.3})
   assert td3.td3 and td3.action_repeat == 5 and td3.noise_std == 0.3
+  # A dotted name reaches a field of a nested config; `ddpg_mdgps` is guided exploration with
+  # the trust region around the actor.
+  over = tts.parse_overrides(["guided.kl_step=20", "guided.cost.angle_weight=10.0"])
+  mdgps = tts.agent_config("ddpg_mdgps", "reach-payload", over)
+  assert (mdgps.exploration, mdgps.guided.trust_region) == ("guided", "actor")
+  assert mdgps.guided.kl_step == 20 and mdgps.guided.cost.angle_weight == 10.0
+  assert mdgps.guided.rollouts == tts.agent_config("ddpg_guided", "reach-payload").guided.rollouts
 
 
 @pytest.mark.parametrize("items, match", [
@@ -44,6 +51,10 @@ def test_malformed_overrides_are_refused(tts, items, match):
 def test_unknown_or_bad_fields_name_themselves(tts):
   with pytest.raises(ValueError, match="'bogus'"):
     tts.agent_config("ppo", "reach", {"bogus": 1})
+  with pytest.raises(ValueError, match="'guided.bogus'"):
+    tts.agent_config("ddpg_guided", "reach-payload", {"guided.bogus": 1})
+  with pytest.raises(ValueError, match="'num_envs' is not a dataclass"):
+    tts.agent_config("ddpg", "reach", {"num_envs.x": 1})
   with pytest.raises(ValueError, match="num_envs"):
     tts.agent_config("ddpg", "reach", {"num_envs": -1})
 

@@ -365,6 +365,8 @@ def test_a_failing_benchmark_script_is_one_line(tmp_path, monkeypatch, capfd):
     (["train", "--env.backend", "warp"], "--env.backend: got 'warp'"),
     (["train", "--eval-episodes", "0"], "--eval-episodes: got 0"),
     (["train", "--algo", "ddpg", "--ddpg.td3"], "--algo td3"),
+    (["train", "--algo", "ddpg", "--ddpg.guided.trust-region", "policy"],
+     "--ddpg.guided.trust-region: got 'policy', expected one of 'controller', 'actor'"),
     (["eval"], "missing RUN_DIR"),
     (["render", "x", "--fps", "0"], "fps: got 0"),
     (["frobnicate"], "unknown command 'frobnicate'"),

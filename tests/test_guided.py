@@ -96,6 +96,53 @@ def test_c_step_improves_the_true_cost_and_keeps_its_trust_region():
   assert float(none.kl) < float(tight.kl)
 
 
+def test_linearize_actor_is_exact_for_an_actor_linear_in_the_state():
+  R, T = 5, 4
+  rng = np.random.default_rng(1)
+  W = jnp.asarray(rng.standard_normal((T, M, N)), jnp.float32)
+  b = jnp.asarray(rng.standard_normal((T, M)), jnp.float32)
+  x = jnp.asarray(rng.standard_normal((R, T + 1, N)), jnp.float32)
+  u = jnp.einsum("tij,rtj->rti", W, x[:, :T]) + b
+  lin = guided.linearize_actor(x, u, jnp.broadcast_to(W, (R, T, M, N)))
+  np.testing.assert_allclose(lin.x_bar, jnp.mean(x, axis=0), rtol=1e-6)
+  probe = jnp.asarray(rng.standard_normal((T, N)), jnp.float32)
+  got = jax.vmap(lambda xk, k: guided.mean_action(lin, xk, k))(probe, jnp.arange(T))
+  np.testing.assert_allclose(got, jnp.einsum("tij,tj->ti", W, probe) + b, rtol=1e-4, atol=1e-5)
+  # A nonlinear actor: the expansions are averaged (the mean of the rollouts' actions at the
+  # mean state when every Jacobian is zero).
+  flat = guided.linearize_actor(x, u, jnp.zeros((R, T, M, N)))
+  np.testing.assert_allclose(flat.u_bar, jnp.mean(u, axis=0), rtol=1e-5)
+
+
+def test_c_step_around_the_actor_keeps_its_trust_region_to_the_actor():
+  """MDGPS's C-step: the KL is to the anchor (the linearized actor), not to the controller that
+  ran; a tight trust region gives a controller near the anchor."""
+  T = 20
+  A, B, c, ref = _problem(T)
+  config = guided.GuidedConfig(rollouts=32, noise=0.05, trust_region="actor")
+  old = _controller(T, 0.0)
+  anchor = _controller(T, [0.3, -0.3, 0.2])
+  x, u = _linear_rollouts(A, B, c, old, jnp.zeros(N), 32, 0.05, jax.random.PRNGKey(0))
+  step = jax.jit(lambda kl, anchor: guided.c_step(
+      x, u, old, jnp.ones(()), ref, dataclasses.replace(config, kl_step=kl), anchor),
+      static_argnums=0)
+  tight = step(0.5, anchor)
+  assert float(tight.kl) <= 0.5 + 1e-6
+  assert float(tight.kl) == pytest.approx(float(guided.kl_along(tight.controller, anchor,
+                                                                config.noise)), rel=1e-5)
+  # Near the anchor, far from the controller that ran.
+  assert float(guided.kl_along(tight.controller, old, config.noise)) > 10 * float(tight.kl)
+  # No anchor given: the old controller is the anchor, as with trust_region='controller'.
+  same = step(0.5, old)
+  plain = jax.jit(lambda: guided.c_step(x, u, old, jnp.ones(()), ref,
+                                        dataclasses.replace(config, kl_step=0.5)))()
+  np.testing.assert_allclose(same.controller.u_bar, plain.controller.u_bar, rtol=1e-6)
+  with pytest.raises(ValueError, match="needs the actor's actions"):
+    guided.improve(guided.Conditions(keys=jnp.zeros((1, 2), jnp.uint32), controller=jax.tree.map(
+        lambda a: a[None], old), reference=jax.tree.map(lambda a: a[None], ref),
+        eta=jnp.ones(1), age=jnp.zeros(1, jnp.int32)), x, u, 32, config)
+
+
 def test_actions_label_every_env_with_its_conditions_controller():
   T, R = 4, 3
   ctrl = jax.tree.map(lambda *a: jnp.stack(a),
@@ -158,6 +205,27 @@ def test_reference_and_first_controller_are_the_classical_ones(payload_env):
                           100, 5, 1.5)
   assert abs(float(near.x[-1, 0]) - (2 * np.pi - 2.5)) < 1e-5  # the short way, within reach
   assert float(jnp.max(jnp.abs(far.u))) <= 1.0
+  # The goal reference: at the goal (the same way round), at rest, from the first step; its
+  # motors hold the links there, as the quintic's last point does.
+  at_goal = guided.reference(env, q0, goal, 100, 5, 1.5, shape="goal")
+  np.testing.assert_allclose(at_goal.x, jnp.broadcast_to(ref.x[-1], at_goal.x.shape), atol=1e-5)
+  np.testing.assert_allclose(at_goal.u, jnp.broadcast_to(ref.u[-1], at_goal.u.shape), atol=1e-6)
+  far_goal = guided.reference(env, jnp.asarray([3.1, 0.0, 0.0]), jnp.asarray([-2.3, 0.0, 0.0]),
+                              100, 5, 1.5, shape="goal")
+  np.testing.assert_allclose(far_goal.x[:, 0], far.x[-1, 0], atol=1e-5)
+
+
+def test_observation_at_the_arm_state_is_the_envs_observation(payload_env):
+  """`model_based.observation_at`, through which MDGPS differentiates the actor: the env's
+  observation at its own state, and the link angles' part moves with `x`."""
+  env = payload_env
+  state = env.reset(jax.random.PRNGKey(4))
+  state = env.step(state, jnp.asarray([0.2, -0.1, 0.3]))
+  x = model_based.arm_state(env, state.pipeline_state)
+  np.testing.assert_allclose(model_based.observation_at(env, state, x), state.obs, atol=1e-6)
+  J = jax.jacfwd(lambda xa: model_based.observation_at(env, state, xa))(x)
+  np.testing.assert_allclose(J[:3, :3], np.eye(3), atol=1e-6)  # wrap_error(q, goal)
+  assert np.abs(np.asarray(J[:, 3:6])).max() > 0  # the spring torques see the motors
 
 
 def test_aged_conditions_are_replaced_and_the_others_kept(payload_env):
@@ -181,6 +249,11 @@ def test_config_refuses_bad_values():
     guided.GuidedConfig(rollouts=4, actor_rollouts=4)
   with pytest.raises(ValueError, match="exploration"):
     ddpg.DDPGConfig(exploration="curious")
+  with pytest.raises(ValueError, match="trust_region: got 'policy', expected one of "
+                                       "'controller', 'actor'"):
+    guided.GuidedConfig(trust_region="policy")
+  with pytest.raises(ValueError, match="reference: got 'step', expected one of 'quintic', 'goal'"):
+    guided.GuidedConfig(reference="step")
 
 
 def _tiny(**overrides):
@@ -217,6 +290,27 @@ def test_a_guided_chunk_runs_the_controllers_and_stores_their_actions(payload_en
   again, _ = chunk(state)
   for a, b in zip(jax.tree.leaves(again.actor_params), jax.tree.leaves(new.actor_params)):
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_guided_chunk_with_the_trust_region_around_the_actor(payload_env):
+  """`trust_region='actor'` (MDGPS): the chunk linearizes the actor at every env's state; its
+  C-step's KL is to that linearization (the actor is near zero at init, the classical controller
+  is not: a tight trust region keeps the new controllers close to the actor)."""
+  config = _tiny(guided=guided.GuidedConfig(rollouts=4, actor_rollouts=1, condition_iterations=2,
+                                            trust_region="actor", kl_step=0.5))
+  trainer = ddpg.make_trainer(config, payload_env)
+  state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+  new, metrics = jax.jit(trainer.chunk)(state)
+  assert all(np.isfinite(float(v)) for v in metrics.values())
+  assert 0 < float(metrics["train/guided_kl"]) <= 0.5 + 1e-5 or \
+      float(metrics["train/guided_eta"]) > 10
+  # The improved controllers' actions moved from the classical controller's toward the actor's.
+  policy = trainer.make_policy(trainer.policy_params(new))
+  u_actor = policy(new.env_state.obs)[0]
+  assert np.abs(np.asarray(u_actor)).max() < 0.5
+  before = np.abs(np.asarray(state.conditions.controller.u_bar)).mean()
+  after = np.abs(np.asarray(new.conditions.controller.u_bar)[[0, 2]]).mean()
+  assert after < before
 
 
 def test_guided_settings_are_checked_against_the_env(payload_env):

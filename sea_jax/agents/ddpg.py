@@ -212,6 +212,15 @@ replay buffer of 4 iterations (a condition's lifetime: older labels are of retir
 See README, "Guided exploration", for what it reached on `reach-payload`."""
 
 
+MDGPS_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
+    GUIDED_SETTINGS, guided=guided_lib.GuidedConfig(trust_region="actor", kl_step=50.0)))
+"""`GUIDED_SETTINGS` with mirror-descent GPS's trust region, around the linearized actor
+(`guided.trust_region='actor'`), and a wider step: the KL to the actor is `kl_step` = 50, i.e.
+at most ~0.2 action units per joint from the actor's action along a new nominal (the default
+2, ~0.04, keeps the controllers at the untrained actor: measured on `reach-payload`, 1.2% success
+at 1 M env steps against 15% with 50). See README, "Guided exploration"."""
+
+
 def td3_config(**overrides) -> DDPGConfig:
   """`DDPGConfig(td3=True, **overrides)`: TD3 (Fujimoto et al.) with this module's defaults."""
   return DDPGConfig(td3=True, **overrides)
@@ -703,13 +712,26 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
   def arm_states(env_state):
     return jax.vmap(lambda d: model_based.arm_state(env, d))(env_state.pipeline_state)
 
+  def actor_linearization(ts: TrainState, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The actor's actions `[E, 3]` at the envs' arm states `x [E, 12]` and their Jacobians
+    `[E, 3, 12]` with respect to them (through the observation; MDGPS's trust region)."""
+    def one(xi, state):
+      act = lambda xa: nets.actor.apply(
+          ts.actor_params, normalize(model_based.observation_at(env, state, xa), ts.normalizer))
+      return act(xi), jax.jacfwd(act)(xi)
+    return jax.vmap(one)(x, ts.env_state)
+
   def guided_step(ts: TrainState, k) -> tuple[TrainState, tuple]:
     """Decision `k` of an iteration: the local controllers act (no auto-reset: the episodes
     end together at the iteration's end)."""
     rng, k_noise, k_learn = jax.random.split(ts.rng, 3)
     x = arm_states(ts.env_state)
-    actor_action = None
-    if config.guided.actor_rollouts:
+    actor_action, linearized = None, ()
+    if config.guided.trust_region == "actor":
+      with jax.named_scope(profiling.POLICY):
+        actor_action, jacobian = actor_linearization(ts, x)
+      linearized = (actor_action, jacobian)
+    elif config.guided.actor_rollouts:
       with jax.named_scope(profiling.POLICY):
         actor_action = nets.actor.apply(ts.actor_params,
                                         normalize(ts.env_state.obs, ts.normalizer))
@@ -726,17 +748,18 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     out = EnvStep(env_state=rep.env_state, transition=transition, metrics=rep.metrics,
                   done=terminated | truncated, truncated=truncated)
     ts, step_metrics = record_and_learn(ts.replace(rng=rng), out, k_learn)
-    return ts, (step_metrics, x, action)
+    return ts, (step_metrics, x, action, linearized)
 
   def guided_iteration(ts: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
     """One GPS iteration: an episode of every env, the C-step, the conditions' turnover."""
     start = ts.replay.position
-    ts, (m, xs, us) = jax.lax.scan(guided_step, ts, jnp.arange(num_decisions))
+    ts, (m, xs, us, linearized) = jax.lax.scan(guided_step, ts, jnp.arange(num_decisions))
     xs = jnp.concatenate([xs, arm_states(ts.env_state)[None]]).swapaxes(0, 1)
     rng, k_new = jax.random.split(ts.rng)
     with jax.named_scope(profiling.UPDATE):
-      conditions, c_metrics = guided_lib.improve(ts.conditions, xs, us.swapaxes(0, 1),
-                                                 config.guided.rollouts, config.guided)
+      conditions, c_metrics = guided_lib.improve(
+          ts.conditions, xs, us.swapaxes(0, 1), config.guided.rollouts, config.guided,
+          actor=tuple(a.swapaxes(0, 1) for a in linearized) or None)
       # The iteration's transitions (the last num_decisions inserts of local_envs rows) are
       # relabelled with the improved controllers' actions.
       labels = guided_lib.relabel(conditions, xs[:, :-1], config.guided.rollouts)

@@ -42,10 +42,18 @@ is the classical controller's); the transitions feed the critic as always (`ddpg
 - lambda mean Q(s, mu(s))` with `lambda = alpha / mean |Q|`, so `alpha = 0` is GPS's pure
 supervised step.
 
+The trust region's anchor (`trust_region`): 'controller' (the default) is the condition's previous
+local controller (Levine and Abbeel 2014); 'actor' is mirror-descent GPS's (Montgomery and Levine
+2016): the actor linearized along the condition's rollouts (`linearize_actor`, from the exact
+Jacobian of the actor composed with the observation of the arm's state, averaged over the
+condition's rollouts), so each C-step moves the controllers at most `kl_step` away from what the
+actor already does, and what the actor is taught stays within its reach; a new condition's iLQR
+still starts from its classical controller.
+
 Where this differs from GPS: the local controllers' noise is a fixed isotropic `noise` (GPS uses
-`Q_uu^-1` of the C-step), so the KL is the mean-action term only; the trust region is around the
-previous local controller (Levine and Abbeel 2014), not around the linearized actor (MDGPS);
-conditions are replaced as they age, so the actor sees many of them.
+`Q_uu^-1` of the C-step), so the KL is the mean-action term only; `kl_step` is fixed (MDGPS adapts
+it from the predicted against the actual improvement); conditions are replaced as they age, so
+the actor sees many of them.
 
 Everything here is pure and un-jitted; `ddpg.make_trainer` calls it inside its chunk.
 """
@@ -68,6 +76,11 @@ ETA_FACTORS = (0.1, 0.3, 1.0, 3.0, 10.0, 100.0, 1e3, 1e4)
 """The trust region's `eta` values solved at once, as factors on the condition's last `eta`."""
 ETA_RANGE = (1e-4, 1e6)
 """`eta` is kept inside this range."""
+REFERENCES = ("quintic", "goal")
+"""`GuidedConfig.reference`'s values: the shape of the cost's reference for the link angles."""
+TRUST_REGIONS = ("controller", "actor")
+"""`GuidedConfig.trust_region`'s values: the C-step's KL to the previous controller, or to the
+linearized actor (mirror-descent GPS)."""
 METRICS = ("guided_kl", "guided_eta", "guided_predicted_cost", "guided_model_error")
 """The C-step's metrics (`improve`), `train/<name>` in a learner's chunk metrics."""
 
@@ -89,8 +102,10 @@ class GuidedConfig:
   """Std of the Gaussian noise on the controllers' actions (action units); it excites the
   rollouts for the fit and sets the KL's scale."""
   kl_step: float = 2.0
-  """The trust region: the largest mean KL per decision between a condition's new and old
-  controller (in units of `1 / (2 noise^2)` times the squared action change)."""
+  """The trust region: the largest mean KL per decision between a condition's new controller
+  and its anchor (the old controller, or the linearized actor), in units of `1 / (2 noise^2)`
+  times the squared action change: 2 allows ~0.04 action units per joint at `noise` 0.02.
+  Around the actor, a wider step (`ddpg.MDGPS_SETTINGS`: 50) lets the controllers lead it."""
   prior_strength: float = 1.0
   """`fit_linear_dynamics`'s pseudo-samples of the pooled fit."""
   cost: model_based.PlannerConfig = dataclasses.field(default_factory=lambda: GUIDED_COST)
@@ -104,7 +119,24 @@ class GuidedConfig:
   controller, still labelled with the controller's action at the states they visit (DAgger's
   remedy for the actor drifting off the controllers' states); the fit uses every rollout."""
 
+  reference: str = "quintic"
+  """The cost's reference (`REFERENCES`): 'quintic', the links along a quintic from the start
+  to the goal over `cost.reference_duration`; 'goal', at the goal from the first step. The
+  quintic's cost at a state depends on the episode's start, which the actor does not observe,
+  so the controllers' actions are not a function of the observation until the quintic ends;
+  the goal's cost is (its optimal controller is the state's and the goal's alone, up to the
+  hidden parameters)."""
+  trust_region: str = "controller"
+  """What the C-step's KL is measured against (`TRUST_REGIONS`): 'controller', the condition's
+  previous controller; 'actor', the actor linearized along the condition's rollouts (MDGPS)."""
+
   def __post_init__(self):
+    if self.reference not in REFERENCES:
+      raise ValueError(f"reference: got {self.reference!r}, expected one of "
+                       f"{', '.join(map(repr, REFERENCES))}")
+    if self.trust_region not in TRUST_REGIONS:
+      raise ValueError(f"trust_region: got {self.trust_region!r}, expected one of "
+                       f"{', '.join(map(repr, TRUST_REGIONS))}")
     for name in ("rollouts", "condition_iterations"):
       validate.integer(name, getattr(self, name), low=1)
     if self.rollouts < 2:
@@ -148,11 +180,12 @@ class Conditions:
 
 
 def reference(env: env_lib.SeaEnv, q0: jax.Array, goal: jax.Array, num_decisions: int,
-              action_repeat: int, duration: float) -> Reference:
+              action_repeat: int, duration: float, shape: str = "quintic") -> Reference:
   """A condition's reference at its decisions, from its start `q0` and `goal`.
 
-  Links along a quintic to the goal (the base yaw the short way round, or the long way where
-  the short way's target lies outside position mode's reach); motors at the angles that hold
+  Links along a quintic to the goal over `duration` (`shape='quintic'`), or at the goal
+  throughout (`'goal'`, at rest), the base yaw the short way round, or the long way where
+  the short way's target lies outside position mode's reach; motors at the angles that hold
   them against gravity (`model_based.reference_from_links`, nominal model). The action's
   reference for decision `k` is the one for the end of its hold, step `(k + 1) action_repeat`:
   in position mode the link angles over `POSITION_RANGE`, in torque mode the nominal gravity
@@ -164,7 +197,10 @@ def reference(env: env_lib.SeaEnv, q0: jax.Array, goal: jax.Array, num_decisions
                   target[0])
   target = target.at[0].set(yaw)
   t = jnp.arange(num_decisions * action_repeat + 1) * env.dt
-  q = classical.quintic(q0, target, t, duration)
+  if shape == "goal":
+    q = jnp.broadcast_to(target, t.shape + target.shape)
+  else:
+    q = classical.quintic(q0, target, t, duration)
   x_ref, u_torque = model_based.reference_from_links(env, q)
   ends = jnp.arange(1, num_decisions + 1) * action_repeat
   if env.config.action_mode == "position":
@@ -218,6 +254,27 @@ def kl_along(new: ilqr.LinearController, old: ilqr.LinearController, noise: floa
   return jnp.mean(jnp.sum(du**2, axis=-1)) / (2.0 * noise**2)
 
 
+def linearize_actor(x: jax.Array, u: jax.Array, jacobian: jax.Array) -> ilqr.LinearController:
+  """The actor as one time-varying linear controller of a condition (MDGPS's linearized policy).
+
+  Each rollout's first-order expansion of the actor at its state, `u_r + J_r (x - x_r)`, is
+  taken around the rollouts' mean state and averaged: `x_bar_t = mean_r x_r,t`,
+  `u_bar_t = mean_r [u_r,t + J_r,t (x_bar_t - x_r,t)]`, `K_t = mean_r J_r,t` (exact for an actor
+  linear in the state).
+
+  Args:
+    x: `[R, T+1, n]` arm states of the rollouts at the decisions and after the last.
+    u: `[R, T, m]` the actor's actions at the first `T`.
+    jacobian: `[R, T, m, n]` their Jacobians with respect to the arm's state.
+  """
+  T = u.shape[1]
+  x_t = x[:, :T]
+  x_bar = jnp.mean(x, axis=0)
+  u_bar = jnp.mean(u + jnp.einsum("rtij,rtj->rti", jacobian, x_bar[None, :T] - x_t), axis=0)
+  return ilqr.LinearController(x_bar=x_bar, u_bar=u_bar, k=jnp.zeros_like(u_bar),
+                               K=jnp.mean(jacobian, axis=0))
+
+
 class CStep(NamedTuple):
   """What `c_step` returns for one condition."""
 
@@ -229,17 +286,21 @@ class CStep(NamedTuple):
 
 
 def c_step(x: jax.Array, u: jax.Array, old: ilqr.LinearController, eta: jax.Array,
-           ref: Reference, config: GuidedConfig) -> CStep:
+           ref: Reference, config: GuidedConfig,
+           anchor: Optional[ilqr.LinearController] = None) -> CStep:
   """One condition's new controller from its rollouts (see the module docstring).
 
   Args:
     x: `[R, T+1, 12]` arm states of the condition's rollouts at the decisions.
     u: `[R, T, 3]` the actions applied (clipped, noise included).
-    old: the controller that ran them.
+    old: the controller that ran them (iLQR's starting point).
     eta: `[]` the condition's last trust-region weight.
     ref: the condition's reference.
     config: settings.
+    anchor: what the trust region is around: `old` if None (`trust_region='controller'`), the
+      linearized actor (`linearize_actor`) with `trust_region='actor'`.
   """
+  anchor = old if anchor is None else anchor
   model = linear_models.fit_linear_dynamics(x, u, config.prior_strength)
   pred = linear_models.predict(model, x, u)
   model_error = jnp.sqrt(jnp.mean((pred[..., :3] - x[:, 1:, :3])**2))
@@ -251,10 +312,10 @@ def c_step(x: jax.Array, u: jax.Array, old: ilqr.LinearController, eta: jax.Arra
   etas = jnp.clip(eta * jnp.asarray(ETA_FACTORS, x.dtype), *ETA_RANGE)
 
   def solve(e):
-    result = ilqr.ilqr(dynamics, with_trust_region(cost, old, e, config.noise), x0, old,
+    result = ilqr.ilqr(dynamics, with_trust_region(cost, anchor, e, config.noise), x0, old,
                        limits, solver)
     c = result.controller
-    return c, kl_along(c, old, config.noise), ilqr.trajectory_cost(cost, result.x, result.u)
+    return c, kl_along(c, anchor, config.noise), ilqr.trajectory_cost(cost, result.x, result.u)
 
   controllers, kls, costs = jax.vmap(solve)(etas)
   ok = kls <= config.kl_step
@@ -270,7 +331,7 @@ def new_conditions(env: env_lib.SeaEnv, keys: jax.Array, num_decisions: int, act
   def one(key):
     state = env.reset(key)
     ref = reference(env, state.info["start"], state.info["goal"], num_decisions, action_repeat,
-                    config.cost.reference_duration)
+                    config.cost.reference_duration, config.reference)
     return initial_controller(env, ref), ref
 
   controller, ref = jax.vmap(one)(keys)
@@ -350,7 +411,8 @@ def relabel(conditions: Conditions, x: jax.Array, rollouts: int) -> jax.Array:
 
 
 def improve(conditions: Conditions, x: jax.Array, u: jax.Array, rollouts: int,
-            config: GuidedConfig) -> tuple[Conditions, dict[str, jax.Array]]:
+            config: GuidedConfig, actor: Optional[tuple[jax.Array, jax.Array]] = None
+            ) -> tuple[Conditions, dict[str, jax.Array]]:
   """The C-step of every condition from the envs' rollouts.
 
   Args:
@@ -359,6 +421,9 @@ def improve(conditions: Conditions, x: jax.Array, u: jax.Array, rollouts: int,
     u: `[M * rollouts, T, 3]` applied actions.
     rollouts: envs per condition.
     config: settings.
+    actor: with `trust_region='actor'` (required there): the actor's actions `[M * rollouts, T,
+      3]` at the envs' states and their Jacobians `[M * rollouts, T, 3, 12]` with respect to
+      the arm's state, which `linearize_actor` turns into each condition's anchor.
 
   Returns:
     The conditions with their new controllers and `eta`, and metrics (means over conditions):
@@ -366,8 +431,14 @@ def improve(conditions: Conditions, x: jax.Array, u: jax.Array, rollouts: int,
   """
   M = conditions.keys.shape[0]
   group = lambda a: a.reshape((M, rollouts) + a.shape[1:])
-  step = jax.vmap(lambda xs, us, c, e, r: c_step(xs, us, c, e, r, config))(
-      group(x), group(u), conditions.controller, conditions.eta, conditions.reference)
+  if config.trust_region == "actor":
+    if actor is None:
+      raise ValueError("trust_region 'actor' needs the actor's actions and Jacobians (actor=)")
+    anchors = jax.vmap(linearize_actor)(group(x), group(actor[0]), group(actor[1]))
+  else:
+    anchors = conditions.controller
+  step = jax.vmap(lambda xs, us, c, e, r, a: c_step(xs, us, c, e, r, config, a))(
+      group(x), group(u), conditions.controller, conditions.eta, conditions.reference, anchors)
   conditions = conditions.replace(controller=step.controller, eta=step.eta)
   metrics = {"guided_kl": jnp.mean(step.kl), "guided_eta": jnp.exp(jnp.mean(jnp.log(step.eta))),
              "guided_predicted_cost": jnp.mean(step.predicted_cost),

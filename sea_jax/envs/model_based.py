@@ -71,6 +71,14 @@ def with_arm_state(env: env_lib.SeaEnv, data, x: jax.Array):
   return data.replace(qpos=qpos, qvel=qvel)
 
 
+def observation_at(env: env_lib.SeaEnv, state: State, x: jax.Array) -> jax.Array:
+  """The observation `env` would give in `state` with the arm's state set to `x [12]`: a pure
+  function of `x` to differentiate a policy of the observation by (the episode's goal, step and
+  parameters are `state`'s; a wrist force sensor's reading is held at `state`'s)."""
+  data = with_arm_state(env, state.pipeline_state, x)
+  return env._observe(data, state.info["goal"], state.info.get("sys"))  # pylint: disable=protected-access
+
+
 def make_step_fn(env: env_lib.SeaEnv) -> Callable[[jax.Array, jax.Array], jax.Array]:
   """One control step of `env`'s physics as `step(x [12], a [3]) -> x' [12]` (pure).
 
