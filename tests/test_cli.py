@@ -367,6 +367,8 @@ def test_a_failing_benchmark_script_is_one_line(tmp_path, monkeypatch, capfd):
     (["train", "--algo", "ddpg", "--ddpg.td3"], "--algo td3"),
     (["train", "--algo", "ddpg", "--ddpg.guided.trust-region", "policy"],
      "--ddpg.guided.trust-region: got 'policy', expected one of 'controller', 'actor'"),
+    (["train", "--algo", "demo-dpg", "--demo-dpg.exploration", "guided", "--demo-dpg.variant",
+      "linear"], "--demo-dpg.variant: got 'linear'; guided exploration trains the deep"),
     (["eval"], "missing RUN_DIR"),
     (["render", "x", "--fps", "0"], "fps: got 0"),
     (["frobnicate"], "unknown command 'frobnicate'"),

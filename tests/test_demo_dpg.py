@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from brax.envs.base import Env, State
 
-from sea_jax.agents import demo_dpg, registry
+from sea_jax.agents import demo_dpg, guided, registry
 from sea_jax.app import runs
 from sea_jax.control import dmp
 from sea_jax.envs import demonstration
@@ -319,3 +319,60 @@ def test_learn_dmp_makes_the_dmp_an_actor_parameter(fitted):
   metrics = jax.jit(trainer.evaluate_params)(params)
   assert 0.0 <= float(metrics["eval/success_rate"]) <= 1.0
   assert np.isfinite(float(metrics["eval/final_error_median"]))
+
+
+# --------------------------------------------------------------------------------- guided
+
+
+def test_guided_config_is_checked():
+  with pytest.raises(ValueError, match="exploration: got 'curious'"):
+    demo_dpg.DemoDPGConfig(exploration="curious")
+  with pytest.raises(ValueError, match="variant: got 'linear'; guided exploration"):
+    demo_dpg.DemoDPGConfig(exploration="guided", variant="linear")
+  with pytest.raises(ValueError, match="guided.trust_region: got 'actor'"):
+    demo_dpg.DemoDPGConfig(exploration="guided",
+                           guided=guided.GuidedConfig(trust_region="actor"))
+  env = env_lib.SeaEnv(env_lib.EnvConfig(task="reach-payload", backend="fused"))
+  with pytest.raises(ValueError, match="guided.rollouts: got 3"):
+    demo_dpg.make_trainer(demo_dpg.DemoDPGConfig(**{
+        **demo_dpg.GUIDED_SETTINGS, "num_envs": 16,
+        "guided": guided.GuidedConfig(rollouts=3, actor_rollouts=1)}), env)
+
+
+def test_a_guided_chunk_drives_the_envs_by_the_controllers_and_trains_dmp_plus_residual():
+  """Guided exploration with the actor `DMP + residual`: the controllers act, their actions are
+  the stored teachers (relabelled after the C-step), and the residual moves toward them."""
+  env = env_lib.SeaEnv(env_lib.EnvConfig(task="reach-payload", backend="fused"))
+  config = demo_dpg.DemoDPGConfig(**{
+      **demo_dpg.GUIDED_SETTINGS, "num_envs": 16, "episode_length": 50, "steps_per_chunk": 10,
+      "grad_updates_per_step": 2, "batch_size": 32, "replay_size": 4096, "hidden_sizes": (32,),
+      "guided": guided.GuidedConfig(rollouts=4, actor_rollouts=1, condition_iterations=2)})
+  trainer = demo_dpg.make_trainer(config, env)
+  state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+  # Every env starts its condition's episode, and the DMP in its state is that episode's.
+  q = np.asarray(state.env_state.pipeline_state.qpos).reshape(4, 4, -1)
+  np.testing.assert_array_equal(q, np.repeat(q[:, :1], 4, axis=1))
+  new, metrics = jax.jit(trainer.chunk)(state)
+  assert trainer.env_steps(new) == 16 * 5 * 10
+  assert float(metrics["train/episodes"]) == 16
+  assert all(np.isfinite(float(v)) for v in metrics.values())
+  assert 0 < float(metrics["train/guided_kl"]) and float(metrics["train/guided_model_error"]) < 0.01
+  np.testing.assert_array_equal(new.conditions.age, [1, 0, 1, 0])
+  # The stored teachers are the improved controllers' actions at the visited states.
+  size = int(new.replay.size)
+  assert size == 16 * 10
+  data = jax.tree.map(lambda a: np.asarray(a[:size]), new.replay.data)
+  assert np.all(np.abs(data.teacher) <= 1.0) and np.std(data.teacher) > 0.01
+  # The applied actions of the controller-driven envs are their teachers plus the noise (std
+  # 0.02), before the relabelling moved the labels by the C-step's change.
+  driven = (np.arange(size) % 4) != 0  # env 0 of each condition is the actor's
+  diff = data.action[driven] - data.teacher[driven]
+  assert np.median(np.abs(diff)) < 0.2
+  # The actor is the DMP plus its residual (bounded by residual_scale): at the start it is the
+  # DMP's command in the observation, and training moved it.
+  obs = new.env_state.obs
+  before = trainer.make_policy(trainer.policy_params(state))(obs)[0]
+  after = trainer.make_policy(trainer.policy_params(new))(obs)[0]
+  nominal = np.asarray(obs[:, demonstration.NOMINAL])
+  assert np.abs(np.asarray(before) - np.clip(nominal, -1, 1)).max() <= config.residual_scale + 1e-6
+  assert np.abs(np.asarray(after) - np.asarray(before)).max() > 1e-4

@@ -516,6 +516,22 @@ def step_envs(env: Env, episode_length: int, action_repeat: int, env_state: EnvS
                  truncated=truncated)
 
 
+@functools.partial(profiling.scoped, profiling.ENV)
+def guided_env_step(env: Env, env_state: EnvState, action: jax.Array, teacher: jax.Array,
+                    last: jax.Array, action_repeat: int) -> EnvStep:
+  """One decision of guided exploration's envs: `action` held for `action_repeat` control steps,
+  no auto-reset (a condition's episodes end together at the iteration's `last` decision, which
+  truncates them), the transitions labelled with the controllers' `teacher` actions."""
+  rep = base.repeat_step(env, env_state, action, action_repeat)
+  terminated = rep.done & ~rep.truncation
+  truncated = (rep.truncation | last) & ~terminated
+  transition = Transition(obs=env_state.obs, action=action, reward=rep.reward,
+                          discount=1.0 - terminated.astype(jnp.float32),
+                          next_obs=rep.env_state.obs, teacher=teacher)
+  return EnvStep(env_state=rep.env_state, transition=transition, metrics=rep.metrics,
+                 done=terminated | truncated, truncated=truncated)
+
+
 def cast_like(fresh: EnvState, like: EnvState) -> EnvState:
   """`fresh` (e.g. reset states) cast to the dtypes of `like` (the stepped ones): a reset may
   build weakly typed zeros, and a scan's carry must keep its types."""
@@ -571,7 +587,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
   obs_size, action_size = env.observation_size, env.action_size
   guided = config.exploration == "guided"
   if guided:
-    num_decisions, num_conditions = _check_guided(config, env, layout, local_envs)
+    num_decisions, num_conditions = check_guided(config, env, layout, local_envs)
   nets = make_networks(config, obs_size, action_size)
   buffer = replay.make_ring_buffer(capacity)
   actor_opt = optax.adam(config.actor_learning_rate)
@@ -738,15 +754,8 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     action, teacher = guided_lib.actions(ts.conditions, x, k, config.guided.rollouts,
                                          config.guided.noise, base.device_rng(k_noise),
                                          actor_action, config.guided.actor_rollouts)
-    with jax.named_scope(profiling.ENV):
-      rep = base.repeat_step(env, ts.env_state, action, config.action_repeat)
-    terminated = rep.done & ~rep.truncation
-    truncated = (rep.truncation | (k == num_decisions - 1)) & ~terminated
-    transition = Transition(obs=ts.env_state.obs, action=action, reward=rep.reward,
-                            discount=1.0 - terminated.astype(jnp.float32),
-                            next_obs=rep.env_state.obs, teacher=teacher)
-    out = EnvStep(env_state=rep.env_state, transition=transition, metrics=rep.metrics,
-                  done=terminated | truncated, truncated=truncated)
+    out = guided_env_step(env, ts.env_state, action, teacher, k == num_decisions - 1,
+                          config.action_repeat)
     ts, step_metrics = record_and_learn(ts.replace(rng=rng), out, k_learn)
     return ts, (step_metrics, x, action, linearized)
 
@@ -757,24 +766,15 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     xs = jnp.concatenate([xs, arm_states(ts.env_state)[None]]).swapaxes(0, 1)
     rng, k_new = jax.random.split(ts.rng)
     with jax.named_scope(profiling.UPDATE):
-      conditions, c_metrics = guided_lib.improve(
-          ts.conditions, xs, us.swapaxes(0, 1), config.guided.rollouts, config.guided,
+      end = guided_lib.end_iteration(
+          env, ts.conditions, xs, us.swapaxes(0, 1), ts.replay.data.teacher, start,
+          base.device_rng(k_new), config.action_repeat, config.guided,
           actor=tuple(a.swapaxes(0, 1) for a in linearized) or None)
-      # The iteration's transitions (the last num_decisions inserts of local_envs rows) are
-      # relabelled with the improved controllers' actions.
-      labels = guided_lib.relabel(conditions, xs[:, :-1], config.guided.rollouts)
-      rows = (start + jnp.arange(num_decisions * local_envs)) % capacity
-      data = ts.replay.data
-      data = data._replace(teacher=data.teacher.at[rows].set(
-          labels.swapaxes(0, 1).reshape(-1, action_size)))
-      ts = ts.replace(replay=ts.replay._replace(data=data))
-    conditions = guided_lib.replace_aged(env, conditions, base.device_rng(k_new), num_decisions,
-                                         config.action_repeat, config.guided)
-    env_state = cast_like(
-        jax.vmap(env.reset)(guided_lib.env_keys(conditions, config.guided.rollouts)),
-        ts.env_state)
-    ts = ts.replace(conditions=conditions, env_state=env_state, rng=rng)
-    return ts, {**m, **{k: jnp.broadcast_to(v, (num_decisions,)) for k, v in c_metrics.items()}}
+    data = ts.replay.data._replace(teacher=end.teacher)
+    env_state = cast_like(jax.vmap(env.reset)(end.reset_keys), ts.env_state)
+    ts = ts.replace(conditions=end.conditions, env_state=env_state, rng=rng,
+                    replay=ts.replay._replace(data=data))
+    return ts, {**m, **{k: jnp.broadcast_to(v, (num_decisions,)) for k, v in end.metrics.items()}}
 
   def run_steps(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
     if not guided:
@@ -815,7 +815,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
       steps=lambda ts: ts.env_steps, env_steps_per_step=1))
 
 
-def _check_guided(config: DDPGConfig, env: Env, layout: base.Layout,
+def check_guided(config: DDPGConfig, env: Env, layout: base.Layout,
                   local_envs: int) -> tuple[int, int]:
   """`(decisions per episode, conditions per device)` of guided exploration, checked.
 

@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import types
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
@@ -73,6 +74,7 @@ from jax.sharding import PartitionSpec as P
 from sea_jax.sim import validate
 from sea_jax.agents import base
 from sea_jax.agents import ddpg
+from sea_jax.agents import guided as guided_lib
 from sea_jax.agents import loop
 from sea_jax.agents import networks
 from sea_jax.agents import parallel
@@ -81,6 +83,7 @@ from sea_jax.agents import replay
 from sea_jax.control import dmp
 from sea_jax.envs import demonstration
 from sea_jax.envs import env as env_lib
+from sea_jax.envs import model_based
 
 Params = Any
 AXIS = parallel.AXIS
@@ -163,9 +166,28 @@ class DemoDPGConfig(base.OffPolicyConfig):
   """Deep variant with td3: the smoothing noise is clipped to +-noise_clip."""
   policy_delay: int = 2
   """Deep variant with td3: critic steps per actor and target update."""
+  exploration: str = "noise"
+  """Deep variant: 'noise' (Gaussian `noise_std` around `DMP + residual`) or 'guided' (Guided
+  Policy Search's local linear controllers, as `ddpg.DDPGConfig.exploration`: they drive the
+  envs, and the actor `DMP + residual` regresses onto their actions; `sea_jax.agents.guided`)."""
+  guided: guided_lib.GuidedConfig = dataclasses.field(default_factory=guided_lib.GuidedConfig)
+  """Settings of guided exploration (`exploration='guided'` only; `trust_region` 'controller')."""
+  guided_alpha: float = 0.1
+  """Guided only: the actor's loss is TD3+BC's toward the controllers' actions, as DDPG's
+  (`ddpg.guided_actor_loss`)."""
 
   def __post_init__(self):
     super().__post_init__()
+    validate.choice("exploration", self.exploration, ddpg.EXPLORATIONS)
+    if not isinstance(self.guided, guided_lib.GuidedConfig):
+      raise ValueError(f"guided: got {type(self.guided).__name__}, expected guided.GuidedConfig")
+    validate.real("guided_alpha", self.guided_alpha, low=0)
+    if self.exploration == "guided" and self.variant != "deep":
+      raise ValueError(f"variant: got {self.variant!r}; guided exploration trains the deep "
+                       f"variant's actor by regression: use variant='deep'")
+    if self.exploration == "guided" and self.guided.trust_region != "controller":
+      raise ValueError(f"guided.trust_region: got {self.guided.trust_region!r}; demo-dpg's "
+                       f"guided exploration keeps it around the controller: use 'controller'")
     validate.integer("policy_delay", self.policy_delay, low=1)
     validate.integer("demo_phase_steps", self.demo_phase_steps, low=0)
     validate.choice("variant", self.variant, VARIANTS)
@@ -186,6 +208,16 @@ class DemoDPGConfig(base.OffPolicyConfig):
   def replays(self) -> bool:
     """Whether the updates sample the replay buffer (always for the deep variant)."""
     return self.variant == "deep" or self.use_replay
+
+
+GUIDED_SETTINGS = types.MappingProxyType(dict(
+    exploration="guided", action_repeat=5, steps_per_chunk=100, grad_updates_per_step=8,
+    batch_size=256, replay_size=102_400, demo_phase_steps=0))
+"""Overrides for guided exploration (`DemoDPGConfig(**GUIDED_SETTINGS)`), as DDPG's
+`ddpg.GUIDED_SETTINGS`: 32 conditions of 8 rollouts (4 driven by the actor) on 256 envs, one
+iteration per chunk at `action_repeat=5` (the C-step's horizon: 100 decisions), 8 gradient steps
+per decision, a replay buffer of 4 iterations; no demonstration phase (the actor regresses onto
+the controllers from the first iteration). See README, "Guided exploration"."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -296,6 +328,8 @@ class TrainState:
     rng: `[2]` key of the run.
     env_steps: `[]` int32 env steps taken (all envs).
     grad_steps: `[]` int32 critic updates taken.
+    conditions: guided exploration only (`[M]` per device, sharded): the local controllers and
+      their conditions (`guided.Conditions`); None otherwise.
   """
 
   actor: Params
@@ -311,15 +345,16 @@ class TrainState:
   rng: jax.Array
   env_steps: jax.Array
   grad_steps: jax.Array
+  conditions: Optional[guided_lib.Conditions] = None
 
 
-def _state_specs() -> TrainState:
+def _state_specs(guided: bool = False) -> TrainState:
   rep, shard = P(), P(AXIS)
   return TrainState(
       actor=rep, critic=rep, target_actor=rep, target_critic=rep, actor_opt_state=rep,
       critic_opt_state=rep, replay=replay.ReplayState(data=shard, position=rep, size=rep),
       env_state=shard, episode_steps=shard, episode_metrics=shard, rng=rep, env_steps=rep,
-      grad_steps=rep)
+      grad_steps=rep, conditions=shard if guided else None)
 
 
 def load_dmp(config: DemoDPGConfig, task: Optional[str] = None) -> dmp.DMPParams:
@@ -402,6 +437,9 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
   base.check_stepping(config, layout, capacity)
   episode_length = layout.episode_length
 
+  guided = config.exploration == "guided"
+  if guided:
+    num_decisions, num_conditions = ddpg.check_guided(config, env, layout, local_envs)
   base_dmp = load_dmp(config, env.config.task) if sea else None
   train_env = policy_env(config, env, base_dmp=base_dmp)
   obs_size, action_size = train_env.observation_size, env.action_size
@@ -472,11 +510,20 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
   def local_init(rng):
     k_actor, k_critic, k_env, k_run = jax.random.split(rng, 4)
     actor, critic = init_actor(k_actor), init_critic(k_critic)
-    env_state = jax.vmap(train_env.reset)(jax.random.split(base.device_rng(k_env), local_envs))
-    env_state = with_dmp(env_state, actor)
+    conditions = None
+    if guided:  # every env starts its condition's episode
+      conditions = guided_lib.initial_conditions(env, base.device_rng(k_env), num_conditions,
+                                                 num_decisions, config.action_repeat,
+                                                 config.guided)
+      keys = guided_lib.env_keys(conditions, config.guided.rollouts)
+    else:
+      keys = jax.random.split(base.device_rng(k_env), local_envs)
+    env_state = with_dmp(jax.vmap(train_env.reset)(keys), actor)
     zeros_obs = jnp.zeros((obs_size,), jnp.float32)
-    example = ddpg.Transition(obs=zeros_obs, action=jnp.zeros((action_size,), jnp.float32),
-                              reward=jnp.zeros(()), discount=jnp.zeros(()), next_obs=zeros_obs)
+    zeros_action = jnp.zeros((action_size,), jnp.float32)
+    example = ddpg.Transition(obs=zeros_obs, action=zeros_action, reward=jnp.zeros(()),
+                              discount=jnp.zeros(()), next_obs=zeros_obs,
+                              teacher=zeros_action if guided else None)
     zeros = jnp.zeros((local_envs,))
     return TrainState(
         actor=actor, critic=critic, target_actor=actor, target_critic=critic,
@@ -484,7 +531,8 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
         replay=buffer.init(example), env_state=env_state,
         episode_steps=jnp.zeros((local_envs,), jnp.int32),
         episode_metrics={k: zeros for k in (*env_state.metrics, "reward")},
-        rng=k_run, env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
+        rng=k_run, env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32),
+        conditions=conditions)
 
   # ---------------------------------------------------------------- one update
   def apply(opt, grads, opt_state, params):
@@ -527,7 +575,12 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
     ts = ts.replace(critic=critic, critic_opt_state=critic_opt_state, grad_steps=grad_steps)
 
     def actor_and_targets(ts):
-      a_loss, a_grads = jax.value_and_grad(ddpg.actor_loss)(ts.actor, nets, ts.critic, batch.obs)
+      if guided:
+        a_loss, a_grads = jax.value_and_grad(ddpg.guided_actor_loss)(
+            ts.actor, nets, ts.critic, batch.obs, batch.teacher, config.guided_alpha)
+      else:
+        a_loss, a_grads = jax.value_and_grad(ddpg.actor_loss)(ts.actor, nets, ts.critic,
+                                                              batch.obs)
       actor, actor_opt_state = apply(actor_opt, a_grads, ts.actor_opt_state, ts.actor)
       return ts.replace(
           actor=actor, actor_opt_state=actor_opt_state,
@@ -567,6 +620,10 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
       action = jnp.clip(mu(ts.actor, obs) + noise, -1.0, 1.0)
     out = ddpg.step_envs(train_env, episode_length, config.action_repeat, ts.env_state,
                          ts.episode_steps, action, base.device_rng(k_reset))
+    return record_and_learn(ts.replace(rng=rng), out, k_learn)
+
+  def record_and_learn(ts: TrainState, out: ddpg.EnvStep, k_learn):
+    """Episode statistics, replay insert, counters, then the updates."""
     sums = {k: ts.episode_metrics[k] + (out.transition.reward if k == "reward" else out.metrics[k])
             for k in ts.episode_metrics}
     finished = out.done.astype(jnp.float32)
@@ -577,7 +634,7 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
         env_state=out.env_state,
         episode_steps=jnp.where(out.done, 0, ts.episode_steps + config.action_repeat),
         episode_metrics=jax.tree.map(lambda v: jnp.where(out.done, 0.0, v), sums),
-        rng=rng, env_steps=ts.env_steps + config.num_envs * config.action_repeat)
+        env_steps=ts.env_steps + config.num_envs * config.action_repeat)
     # The critic learns from the first step on; the actor after the demonstration phase.
     learn = base.make_learn(functools.partial(update, latest=out.transition),
                             config.grad_updates_per_step, LEARN_KEYS)
@@ -587,11 +644,59 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
     ts = ts.replace(env_state=with_dmp(ts.env_state, ts.actor))
     return ts, step_metrics
 
+  # ---------------------------------------------------------------- guided exploration
+  def arm_states(env_state):
+    return jax.vmap(lambda d: model_based.arm_state(env, d))(env_state.pipeline_state)
+
+  def guided_step(ts: TrainState, k):
+    """Decision `k` of an iteration: the local controllers act (the first `actor_rollouts` of a
+    condition's envs: the actor), every env labelled with its controller's action; no
+    auto-reset (the episodes end together at the iteration's end)."""
+    rng, k_noise, k_learn = jax.random.split(ts.rng, 3)
+    x = arm_states(ts.env_state)
+    actor_action = None
+    if config.guided.actor_rollouts:
+      with jax.named_scope(profiling.POLICY):
+        actor_action = mu(ts.actor, ts.env_state.obs)
+    action, teacher = guided_lib.actions(ts.conditions, x, k, config.guided.rollouts,
+                                         config.guided.noise, base.device_rng(k_noise),
+                                         actor_action, config.guided.actor_rollouts)
+    out = ddpg.guided_env_step(train_env, ts.env_state, action, teacher,
+                               k == num_decisions - 1, config.action_repeat)
+    ts, step_metrics = record_and_learn(ts.replace(rng=rng), out, k_learn)
+    return ts, (step_metrics, x, action)
+
+  def guided_iteration(ts: TrainState, _):
+    """One GPS iteration: an episode of every env, the C-step, the conditions' turnover."""
+    start = ts.replay.position
+    ts, (m, xs, us) = jax.lax.scan(guided_step, ts, jnp.arange(num_decisions))
+    xs = jnp.concatenate([xs, arm_states(ts.env_state)[None]]).swapaxes(0, 1)
+    rng, k_new = jax.random.split(ts.rng)
+    with jax.named_scope(profiling.UPDATE):
+      end = guided_lib.end_iteration(env, ts.conditions, xs, us.swapaxes(0, 1),
+                                     ts.replay.data.teacher, start, base.device_rng(k_new),
+                                     config.action_repeat, config.guided)
+    env_state = ddpg.cast_like(with_dmp(jax.vmap(train_env.reset)(end.reset_keys), ts.actor),
+                               ts.env_state)
+    ts = ts.replace(conditions=end.conditions, env_state=env_state, rng=rng,
+                    replay=ts.replay._replace(data=ts.replay.data._replace(teacher=end.teacher)))
+    return ts, {**m, **{k: jnp.broadcast_to(v, (num_decisions,)) for k, v in end.metrics.items()}}
+
+  def run_steps(ts: TrainState):
+    if not guided:
+      return jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
+    ts, m = jax.lax.scan(guided_iteration, ts, None,
+                         length=config.steps_per_chunk // num_decisions)
+    return ts, jax.tree.map(lambda v: v.reshape((-1,) + v.shape[2:]), m)
+
   def local_chunk(ts: TrainState):
-    ts, m = jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
+    ts, m = run_steps(ts)
     metrics = loop.episode_metrics(m.pop("episodes"), {k[4:]: m.pop(k) for k in list(m)
                                                        if k.startswith("sum_")})
     metrics.update({f"train/{k}": jnp.mean(v) for k, v in m.items()})
+    if guided:  # the C-step's metrics are the device's conditions'
+      metrics.update({f"train/{k}": jax.lax.pmean(jnp.mean(m[k]), AXIS)
+                      for k in guided_lib.METRICS})
     metrics["train/env_steps"] = ts.env_steps
     metrics["train/grad_steps"] = ts.grad_steps
     return ts, metrics
@@ -618,7 +723,8 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
       policy=replay_dmp) if sea else None
 
   return base.build_trainer(config, layout, base.Agent(
-      init=local_init, chunk=local_chunk, state_specs=_state_specs(), make_policy=make_policy,
+      init=local_init, chunk=local_chunk, state_specs=_state_specs(guided),
+      make_policy=make_policy,
       policy_params=lambda ts: PolicyParams(actor=ts.actor), steps=lambda ts: ts.env_steps,
       env_steps_per_step=1,
       policy_env=lambda env_, params: policy_env(config, env_, params, base_dmp),

@@ -444,3 +444,45 @@ def improve(conditions: Conditions, x: jax.Array, u: jax.Array, rollouts: int,
              "guided_predicted_cost": jnp.mean(step.predicted_cost),
              "guided_model_error": jnp.mean(step.model_error)}
   return conditions, metrics
+
+
+class IterationEnd(NamedTuple):
+  """What `end_iteration` returns."""
+
+  conditions: Conditions  # one iteration older, improved, the aged ones replaced
+  teacher: jax.Array  # the replay buffer's `teacher` rows, the iteration's relabelled
+  reset_keys: jax.Array  # `[M * rollouts, 2]` the envs' reset keys for the next iteration
+  metrics: dict[str, jax.Array]  # `METRICS`, means over the conditions
+
+
+def end_iteration(env: env_lib.SeaEnv, conditions: Conditions, x: jax.Array, u: jax.Array,
+                  teacher: jax.Array, start: jax.Array, rng: jax.Array, action_repeat: int,
+                  config: GuidedConfig, actor: Optional[tuple[jax.Array, jax.Array]] = None
+                  ) -> IterationEnd:
+  """A learner's steps after an iteration's rollouts: the C-step (`improve`), the relabelling of
+  the iteration's transitions in the replay buffer with the improved controllers' actions
+  (`relabel`), and the conditions' turnover (`replace_aged`).
+
+  Args:
+    env: the `SeaEnv` the conditions reset.
+    conditions: `[M]` the conditions that ran.
+    x: `[E, T+1, 12]` the envs' arm states at the decisions and after the last (`E = M *
+      rollouts`).
+    u: `[E, T, 3]` the applied actions.
+    teacher: `[capacity, 3]` the replay buffer's `teacher` rows; the iteration's transitions are
+      the last `T` inserts of `E` rows each, from row `start` on (a ring).
+    start: `[]` the buffer's insert position before the iteration.
+    rng: key of the new conditions.
+    action_repeat: control steps per decision.
+    config: settings.
+    actor: the actor's actions and Jacobians (`improve`'s, with `trust_region='actor'`).
+  """
+  rollouts = config.rollouts
+  conditions, metrics = improve(conditions, x, u, rollouts, config, actor)
+  labels = relabel(conditions, x[:, :-1], rollouts)  # [E, T, 3]
+  E, T = labels.shape[:2]
+  rows = (start + jnp.arange(T * E)) % teacher.shape[0]
+  teacher = teacher.at[rows].set(labels.swapaxes(0, 1).reshape(-1, labels.shape[-1]))
+  conditions = replace_aged(env, conditions, rng, T, action_repeat, config)
+  return IterationEnd(conditions=conditions, teacher=teacher,
+                      reset_keys=env_keys(conditions, rollouts), metrics=metrics)
