@@ -38,6 +38,10 @@ one-demonstration fit and 0). The gradient reaches them through the DMP's step f
 in the observation (one control step; the DMP's state itself is part of the env state and
 follows the learned weights, which the learner writes into the envs' `info` before each step).
 
+`exploration='guided'` (deep variant): Guided Policy Search's local linear controllers drive the
+envs instead of noise around the actor, and the actor `DMP + residual` regresses onto their
+actions (`sea_jax.agents.guided`; the same iteration as DDPG's `exploration='guided'`).
+
 Data parallel like the other agents: one `TrainState` pytree on a 1-D mesh, envs and replay
 sharded, everything else replicated with `pmean`-averaged gradients. The run settings, the mesh,
 the `shard_map`, the evaluation and the gradient steps' scan are the shared skeleton's

@@ -5,8 +5,9 @@ Levine and Abbeel 2014, "Learning neural network policies with guided policy sea
 dynamics"; Montgomery and Levine 2016, mirror-descent GPS): instead of noise around the actor, the
 envs are driven by time-varying linear controllers, one per *condition* (an episode's start,
 goal and hidden parameters), which are improved between iterations by iLQR on dynamics fitted
-to their own rollouts; the actor is trained to reproduce them (`sea_jax.agents.ddpg` with
-`exploration='guided'`).
+to their own rollouts; the actor is trained to reproduce them (`sea_jax.agents.ddpg` and
+`sea_jax.agents.demo_dpg` with `exploration='guided'`; `end_iteration` is their shared step
+after an iteration's rollouts).
 
 One iteration (one episode of every env, all envs in lockstep):
 
@@ -55,7 +56,7 @@ Where this differs from GPS: the local controllers' noise is a fixed isotropic `
 it from the predicted against the actual improvement); conditions are replaced as they age, so
 the actor sees many of them.
 
-Everything here is pure and un-jitted; `ddpg.make_trainer` calls it inside its chunk.
+Everything here is pure and un-jitted; the learners' `make_trainer` call it inside their chunk.
 """
 
 from __future__ import annotations
