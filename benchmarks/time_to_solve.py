@@ -65,7 +65,8 @@ from typing import Any, Optional
 
 AGENTS = ("ppo", "sac", "ddpg", "td3")
 OPTIONAL_AGENTS = ("ppo_brax", "dmp", "demo_dpg", "demo_dpg_linear", "demo_dpg_no_demo_phase",
-                   "demo_dpg_learn_dmp", "ddpg_guided", "td3_guided", "ddpg_mdgps", "demo_dpg_guided")
+                   "demo_dpg_learn_dmp", "ddpg_guided", "td3_guided", "ddpg_mdgps",
+                   "demo_dpg_guided")
 TASKS = ("seed", "reach", "reach-payload", "insert")
 DEFAULT_TASKS = ("seed", "reach")  # TASK_SPEC v2's tasks on request: --tasks reach-payload,insert
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
@@ -109,8 +110,8 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   the linearized actor, mirror-descent GPS). The learning-from-demonstration rows
   (`sea_jax.agents.demo_dpg`, in position mode, their policy acting in `demo_dpg.policy_env(config, env, params)`): `demo_dpg`
   its defaults (deep), `demo_dpg_linear` the linear variant, `demo_dpg_no_demo_phase` without
-  the critic's demonstration phase, `demo_dpg_learn_dmp` with DMP updates, `demo_dpg_guided` its `GUIDED_SETTINGS` (guided
-  exploration, the actor `DMP + residual`), and `dmp` the DMP
+  the critic's demonstration phase, `demo_dpg_learn_dmp` with DMP updates, `demo_dpg_guided`
+  its `GUIDED_SETTINGS` (guided exploration, the actor `DMP + residual`), and `dmp` the DMP
   alone (the actor never moves, so every evaluation is the DMP's).
   """
   long = dict(num_timesteps=200_000_000)

@@ -815,9 +815,10 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
       steps=lambda ts: ts.env_steps, env_steps_per_step=1))
 
 
-def check_guided(config: DDPGConfig, env: Env, layout: base.Layout,
-                  local_envs: int) -> tuple[int, int]:
-  """`(decisions per episode, conditions per device)` of guided exploration, checked.
+def check_guided(config: base.OffPolicyConfig, env: Env, layout: base.Layout,
+                 local_envs: int) -> tuple[int, int]:
+  """`(decisions per episode, conditions per device)` of guided exploration, checked (a config
+  with `guided`, `steps_per_chunk`, `replay_size` and `action_repeat`: DDPG's, demo-dpg's).
 
   Raises:
     ValueError: the env is not a `SeaEnv`; the envs do not divide into conditions;
