@@ -725,9 +725,6 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     return ts, step_metrics
 
   # ---------------------------------------------------------------- guided exploration
-  def arm_states(env_state):
-    return jax.vmap(lambda d: model_based.arm_state(env, d))(env_state.pipeline_state)
-
   def actor_linearization(ts: TrainState, x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The actor's actions `[E, 3]` at the envs' arm states `x [E, 12]` and their Jacobians
     `[E, 3, 12]` with respect to them (through the observation; MDGPS's trust region)."""
@@ -741,7 +738,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     """Decision `k` of an iteration: the local controllers act (no auto-reset: the episodes
     end together at the iteration's end)."""
     rng, k_noise, k_learn = jax.random.split(ts.rng, 3)
-    x = arm_states(ts.env_state)
+    x = guided_lib.arm_states(env, ts.env_state)
     actor_action, linearized = None, ()
     if config.guided.trust_region == "actor":
       with jax.named_scope(profiling.POLICY):
@@ -763,7 +760,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     """One GPS iteration: an episode of every env, the C-step, the conditions' turnover."""
     start = ts.replay.position
     ts, (m, xs, us, linearized) = jax.lax.scan(guided_step, ts, jnp.arange(num_decisions))
-    xs = jnp.concatenate([xs, arm_states(ts.env_state)[None]]).swapaxes(0, 1)
+    xs = jnp.concatenate([xs, guided_lib.arm_states(env, ts.env_state)[None]]).swapaxes(0, 1)
     rng, k_new = jax.random.split(ts.rng)
     with jax.named_scope(profiling.UPDATE):
       end = guided_lib.end_iteration(

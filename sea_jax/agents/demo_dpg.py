@@ -87,7 +87,6 @@ from sea_jax.agents import replay
 from sea_jax.control import dmp
 from sea_jax.envs import demonstration
 from sea_jax.envs import env as env_lib
-from sea_jax.envs import model_based
 
 Params = Any
 AXIS = parallel.AXIS
@@ -649,15 +648,12 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
     return ts, step_metrics
 
   # ---------------------------------------------------------------- guided exploration
-  def arm_states(env_state):
-    return jax.vmap(lambda d: model_based.arm_state(env, d))(env_state.pipeline_state)
-
   def guided_step(ts: TrainState, k):
     """Decision `k` of an iteration: the local controllers act (the first `actor_rollouts` of a
     condition's envs: the actor), every env labelled with its controller's action; no
     auto-reset (the episodes end together at the iteration's end)."""
     rng, k_noise, k_learn = jax.random.split(ts.rng, 3)
-    x = arm_states(ts.env_state)
+    x = guided_lib.arm_states(env, ts.env_state)
     actor_action = None
     if config.guided.actor_rollouts:
       with jax.named_scope(profiling.POLICY):
@@ -674,7 +670,7 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
     """One GPS iteration: an episode of every env, the C-step, the conditions' turnover."""
     start = ts.replay.position
     ts, (m, xs, us) = jax.lax.scan(guided_step, ts, jnp.arange(num_decisions))
-    xs = jnp.concatenate([xs, arm_states(ts.env_state)[None]]).swapaxes(0, 1)
+    xs = jnp.concatenate([xs, guided_lib.arm_states(env, ts.env_state)[None]]).swapaxes(0, 1)
     rng, k_new = jax.random.split(ts.rng)
     with jax.named_scope(profiling.UPDATE):
       end = guided_lib.end_iteration(env, ts.conditions, xs, us.swapaxes(0, 1),

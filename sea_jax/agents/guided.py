@@ -132,12 +132,10 @@ class GuidedConfig:
   previous controller; 'actor', the actor linearized along the condition's rollouts (MDGPS)."""
 
   def __post_init__(self):
-    if self.reference not in REFERENCES:
-      raise ValueError(f"reference: got {self.reference!r}, expected one of "
-                       f"{', '.join(map(repr, REFERENCES))}")
-    if self.trust_region not in TRUST_REGIONS:
-      raise ValueError(f"trust_region: got {self.trust_region!r}, expected one of "
-                       f"{', '.join(map(repr, TRUST_REGIONS))}")
+    for name, allowed in (("reference", REFERENCES), ("trust_region", TRUST_REGIONS)):
+      if getattr(self, name) not in allowed:
+        raise ValueError(f"{name}: got {getattr(self, name)!r}, expected one of "
+                         f"{', '.join(map(repr, allowed))}")
     for name in ("rollouts", "condition_iterations"):
       validate.integer(name, getattr(self, name), low=1)
     if self.rollouts < 2:
@@ -359,6 +357,11 @@ def initial_conditions(env: env_lib.SeaEnv, rng: jax.Array, num_conditions: int,
   age = jnp.arange(num_conditions, dtype=jnp.int32) % config.condition_iterations
   return new_conditions(env, jax.random.split(rng, num_conditions), num_decisions, action_repeat,
                         config, age)
+
+
+def arm_states(env: env_lib.SeaEnv, env_state) -> jax.Array:
+  """`[E, 12]` arm states (`model_based.arm_state`) of a batch of `E` envs' states."""
+  return jax.vmap(lambda d: model_based.arm_state(env, d))(env_state.pipeline_state)
 
 
 def env_keys(conditions: Conditions, rollouts: int) -> jax.Array:
