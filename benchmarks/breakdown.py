@@ -59,14 +59,14 @@ def measure(agent: str, task: str, warm_chunks: int, quick: bool) -> dict[str, A
   evaluate_fn = loop.task_spec_evaluation(env, trainer.make_policy, episodes,
                                           evaluation.EVAL_SEED, trainer.policy_env)
   state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-  t0 = time.perf_counter()
-  chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
-  compile_s = time.perf_counter() - t0
+  chunk, phases = profiling.compile_phases(trainer.chunk, state, donate_argnums=(0,))
   for _ in range(warm_chunks):
     state, _ = chunk(state)
   jax.block_until_ready(state)
   result = profiling.breakdown(trainer, state, evaluate_fn)
-  result["compile_chunk_s"] = compile_s  # the training loop's (donating) program, cold
+  # The training loop's (donating) program, cold: the breakdown's own second compile of the
+  # chunk reuses the traces of the functions inside it.
+  result["compile_chunk_s"], result["compile_phases_s"] = sum(phases.values()), phases
   result.update(agent=agent, task=task, warm_chunks=warm_chunks,
                 env_steps=int(trainer.env_steps(state)),
                 env_steps_per_s=result["env_steps_per_chunk"] / result["chunk_s"],

@@ -17,6 +17,7 @@ the guided learner is what must generalize to new episodes (its rows are
 
     python benchmarks/guided.py                     # 32 conditions x 8 rollouts, 6 iterations, seeds 0,1,2
     python benchmarks/guided.py --conditions 16 --rollouts 16 --iterations 8 --seeds 0
+    python benchmarks/guided.py --task insert      # the controllers track each episode's descent
 """
 
 from __future__ import annotations
@@ -33,20 +34,21 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import time_to_solve  # noqa: E402  (the shared helpers: parse_seeds, format_range)
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+TASKS = ("reach-payload", "insert")
 
 
-def run(seed: int, conditions: int, rollouts: int, iterations: int, noise: float,
-        action_repeat: int = 5) -> dict:
-  """One seed: the conditions' success and final error after each iteration."""
+def make_run(task: str, conditions: int, rollouts: int, iterations: int, noise: float,
+             action_repeat: int = 5):
+  """`run(seed) -> {"seed", "points"}`: one seed's conditions' success and final error after
+  each iteration (the programs compiled once, for every seed)."""
   import jax
   import jax.numpy as jnp
   import numpy as np
   from sea_jax.agents import base, guided
   from sea_jax.envs import env as env_lib
-  from sea_jax.envs import model_based
+  from sea_jax.envs import make, model_based
 
-  env = env_lib.SeaEnv(env_lib.EnvConfig(task="reach-payload", action_mode="position",
-                                         backend="fused"))
+  env = make.make_env(env_lib.EnvConfig(task=task, action_mode="position"))
   config = guided.GuidedConfig(rollouts=rollouts, condition_iterations=iterations + 1,
                                noise=noise, actor_rollouts=0)
   T = env.episode_length // action_repeat
@@ -65,9 +67,11 @@ def run(seed: int, conditions: int, rollouts: int, iterations: int, noise: float
     xs = jnp.concatenate([xs, arm(state.pipeline_state)[None]]).swapaxes(0, 1)
     return xs, us.swapaxes(0, 1), jax.vmap(env.final_outcome)(state)
 
+  @jax.jit
   def score(conds, rng):
     _, _, clean = rollouts_of(conds, rng, 0.0)
-    return clean.success[::rollouts], clean.final_error[::rollouts]
+    pick = lambda a: a[::rollouts]
+    return pick(clean.success), pick(clean.final_error), pick(clean.peak_contact_force)
 
   @jax.jit
   def iteration(conds, rng):
@@ -75,24 +79,31 @@ def run(seed: int, conditions: int, rollouts: int, iterations: int, noise: float
     conds, metrics = guided.improve(conds, xs, us, rollouts, config)
     return conds, metrics, score(conds, jax.random.fold_in(rng, 1))
 
-  rng = jax.random.PRNGKey(seed)
-  conds = guided.initial_conditions(env, rng, conditions, T, action_repeat, config)
-  success, error = jax.jit(score)(conds, rng)
-  points = [{"iteration": 0, "env_steps": 0, "success": float(np.mean(success)),
-             "final_error_median": float(np.median(error)), "wall_s": 0.0}]
-  start = time.monotonic()
-  for i in range(1, iterations + 1):
-    conds, metrics, (success, error) = iteration(conds, jax.random.fold_in(rng, i))
-    jax.block_until_ready(success)
-    points.append({"iteration": i, "env_steps": i * conditions * rollouts * env.episode_length,
-                   "success": float(np.mean(success)),
-                   "final_error_median": float(np.median(error)),
-                   "wall_s": time.monotonic() - start,
-                   **{k: float(v) for k, v in metrics.items()}})
-    print(f"  seed {seed} iteration {i}: success {points[-1]['success']:.1%}, median final "
-          f"error {points[-1]['final_error_median']:.2e} rad, KL {metrics['guided_kl']:.2f}",
-          flush=True)
-  return {"seed": seed, "points": points}
+  first = jax.jit(lambda rng: guided.initial_conditions(env, rng, conditions, T, action_repeat,
+                                                        config))
+
+  def point(i, scored, wall_s, metrics):
+    success, error, force = (np.asarray(a) for a in scored)
+    return {"iteration": i, "env_steps": i * conditions * rollouts * env.episode_length,
+            "success": float(np.mean(success)), "final_error_median": float(np.median(error)),
+            "peak_contact_force_median": float(np.median(force)), "wall_s": wall_s,
+            **{k: float(v) for k, v in metrics.items()}}
+
+  def run(seed: int) -> dict:
+    rng = jax.random.PRNGKey(seed)
+    conds = first(rng)
+    points = [point(0, score(conds, rng), 0.0, {})]
+    start = time.monotonic()
+    for i in range(1, iterations + 1):
+      conds, metrics, scored = iteration(conds, jax.random.fold_in(rng, i))
+      jax.block_until_ready(scored)
+      points.append(point(i, scored, time.monotonic() - start, metrics))
+      print(f"  seed {seed} iteration {i}: success {points[-1]['success']:.1%}, median final "
+            f"error {points[-1]['final_error_median']:.2e}, KL {metrics['guided_kl']:.2f}",
+            flush=True)
+    return {"seed": seed, "points": points}
+
+  return run
 
 
 def summarize(runs: list[dict]) -> list[dict]:
@@ -103,7 +114,7 @@ def summarize(runs: list[dict]) -> list[dict]:
   for i in range(len(runs[0]["points"])):
     pts = [r["points"][i] for r in runs]
     row = {"iteration": i, "env_steps": pts[0]["env_steps"], "seeds": [r["seed"] for r in runs]}
-    for key in ("success", "final_error_median"):
+    for key in ("success", "final_error_median", "peak_contact_force_median"):
       vals = [p[key] for p in pts]
       row[key] = float(np.median(vals))
       row[f"{key}_range"] = [min(vals), max(vals)]
@@ -113,28 +124,38 @@ def summarize(runs: list[dict]) -> list[dict]:
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser.add_argument("--task", default="reach-payload", choices=TASKS,
+                      help="reach-payload (fused backend) or insert (MJX with contacts; the "
+                           "controllers track the descent onto each episode's hole)")
   parser.add_argument("--conditions", type=int, default=32)
   parser.add_argument("--rollouts", type=int, default=8)
   parser.add_argument("--iterations", type=int, default=6)
   parser.add_argument("--noise", type=float, default=0.02)
   parser.add_argument("--seeds", default="0,1,2")
-  parser.add_argument("--out", type=pathlib.Path, default=RESULTS / "guided.json")
+  parser.add_argument("--out", type=pathlib.Path, default=None,
+                      help="default results/guided.json (reach-payload), guided_insert.json")
   args = parser.parse_args(argv)
   seeds = time_to_solve.parse_seeds(parser, args.seeds)
+  if args.out is None:
+    args.out = RESULTS / ("guided.json" if args.task == "reach-payload" else "guided_insert.json")
   for name in ("conditions", "rollouts", "iterations"):
     if getattr(args, name) < 1 or (name == "rollouts" and args.rollouts < 2):
       parser.error(f"--{name}: got {getattr(args, name)}, must be >= {2 if name == 'rollouts' else 1}")
   load = os.getloadavg()
-  runs = [run(s, args.conditions, args.rollouts, args.iterations, args.noise) for s in seeds]
+  run = make_run(args.task, args.conditions, args.rollouts, args.iterations, args.noise)
+  runs = [run(s) for s in seeds]
   rows = summarize(runs)
   fmt = time_to_solve.format_range
-  print(f"\nlocal controllers alone on reach-payload ({args.conditions} conditions x "
+  unit = "m" if args.task == "insert" else "rad"
+  print(f"\nlocal controllers alone on {args.task} ({args.conditions} conditions x "
         f"{args.rollouts} rollouts, seeds {seeds}; median [min-max])")
-  print(f"{'iteration':>9} {'env steps':>10} {'success':>22} {'median final error, rad':>30}")
+  print(f"{'iteration':>9} {'env steps':>10} {'success':>22} {'median final error, ' + unit:>30} "
+        f"{'peak contact force, N':>26}")
   for r in rows:
     print(f"{r['iteration']:>9} {r['env_steps'] / 1e6:>9.2f}M "
-          f"{fmt(r, 'success', '.1f', 100, '%'):>22} {fmt(r, 'final_error_median', '.1e'):>30}")
-  out = {"task": "reach-payload", "action_mode": "position", "conditions": args.conditions,
+          f"{fmt(r, 'success', '.1f', 100, '%'):>22} {fmt(r, 'final_error_median', '.1e'):>30} "
+          f"{fmt(r, 'peak_contact_force_median', '.1f'):>26}")
+  out = {"task": args.task, "action_mode": "position", "conditions": args.conditions,
          "rollouts": args.rollouts, "noise": args.noise, "seeds": seeds, "rows": rows,
          "runs": runs, "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                    "load_before": load, "load_after": os.getloadavg()}}

@@ -111,7 +111,8 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   (`sea_jax.agents.demo_dpg`, in position mode, their policy acting in `demo_dpg.policy_env(config, env, params)`): `demo_dpg`
   its defaults (deep), `demo_dpg_linear` the linear variant, `demo_dpg_no_demo_phase` without
   the critic's demonstration phase, `demo_dpg_learn_dmp` with DMP updates, `demo_dpg_guided`
-  its `GUIDED_SETTINGS` (guided exploration, the actor `DMP + residual`), and `dmp` the DMP
+  its `GUIDED_SETTINGS` (guided exploration, the actor `DMP + residual`; a guided agent's chunk is
+  one episode's decisions on every task), and `dmp` the DMP
   alone (the actor never moves, so every evaluation is the DMP's).
   """
   long = dict(num_timesteps=200_000_000)
@@ -137,6 +138,12 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
     settings = (ddpg.GUIDED_SETTINGS if agent.endswith("_guided") else
                 ddpg.MDGPS_SETTINGS if agent.endswith("_mdgps") else ddpg.SEA_SETTINGS)
     config = ddpg.DDPGConfig(**{**settings, "td3": agent.startswith("td3"), **long})
+  if getattr(config, "exploration", "noise") == "guided":
+    # One iteration (an episode of every env) per chunk on every task: `insert`'s 3 s episodes
+    # have 60 decisions at action_repeat 5, where the settings' 100 are `reach-payload`'s 5 s.
+    from sea_jax.envs import env as env_lib
+    horizon = env_lib.EnvConfig(task=task).horizon
+    config = dataclasses.replace(config, steps_per_chunk=horizon // config.action_repeat)
   if not overrides:
     return config
   # Sequences arrive as JSON lists from the driver; the configs take tuples.

@@ -39,6 +39,11 @@ def test_overrides_parse_literals_and_reach_the_config(tts):
   assert (mdgps.exploration, mdgps.guided.trust_region) == ("guided", "actor")
   assert mdgps.guided.kl_step == 20 and mdgps.guided.cost.angle_weight == 10.0
   assert mdgps.guided.rollouts == tts.agent_config("ddpg_guided", "reach-payload").guided.rollouts
+  # A guided chunk is one episode's decisions: 100 on reach-payload's 5 s, 60 on insert's 3 s.
+  assert tts.agent_config("ddpg_guided", "reach-payload").steps_per_chunk == 100
+  assert tts.agent_config("demo_dpg_guided", "insert").steps_per_chunk == 60
+  assert tts.agent_config("ddpg", "insert").steps_per_chunk == tts.agent_config(
+      "ddpg", "reach").steps_per_chunk
 
 
 @pytest.mark.parametrize("items, match", [

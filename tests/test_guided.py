@@ -369,12 +369,16 @@ def test_the_benchmark_summarizes_seeds_and_refuses_bad_sizes(capsys):
   import sys
   sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
   import guided as bench  # benchmarks/guided.py
-  runs = [{"seed": s, "points": [{"env_steps": 0, "success": v, "final_error_median": e}]}
-          for s, v, e in ((0, 0.5, 0.1), (1, 0.75, 0.01), (2, 1.0, 0.001))]
+  runs = [{"seed": s, "points": [{"env_steps": 0, "success": v, "final_error_median": e,
+                                   "peak_contact_force_median": f}]}
+          for s, v, e, f in ((0, 0.5, 0.1, 9.0), (1, 0.75, 0.01, 0.0), (2, 1.0, 0.001, 12.0))]
   (row,) = bench.summarize(runs)
   assert row["success"] == 0.75 and row["success_range"] == [0.5, 1.0]
   assert row["final_error_median"] == 0.01 and row["final_error_median_range"] == [0.001, 0.1]
-  with pytest.raises(SystemExit) as e:
-    bench.main(["--rollouts", "1"])
-  assert e.value.code == 2
-  assert "--rollouts: got 1, must be >= 2" in capsys.readouterr().err
+  assert row["peak_contact_force_median"] == 9.0
+  for argv, message in ((["--rollouts", "1"], "--rollouts: got 1, must be >= 2"),
+                        (["--task", "seed"], "argument --task: invalid choice: 'seed'")):
+    with pytest.raises(SystemExit) as e:
+      bench.main(argv)
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err

@@ -398,3 +398,50 @@ def test_render_shows_the_block_and_the_contacts(env):
   # Contact points and force arrows are drawn where the sphere touches, and only there.
   assert np.any(frames["rim"] != plain["rim"])
   np.testing.assert_array_equal(frames["away"], plain["away"])
+
+
+# ------------------------------------------------------------------ privileged path, learners
+def test_privileged_path_is_the_oracle_descent_onto_the_displaced_hole(env):
+  """`privileged_path` (what GPS's local controllers track on `insert`) puts the sphere on the
+  scripted descent shifted by the episode's hidden offset, as the oracle baseline does; the
+  contact-free tasks have none (their quintic to the goal is the reference)."""
+  from sea_jax.agents import guided
+
+  offset = jnp.asarray([0.021, -0.013])
+  state = env.reset_to(jnp.asarray(env.start_q), jnp.asarray(env.goal_q), offset=offset)
+  path = np.asarray(jax.jit(env.privileged_path)(state))
+  assert path.shape == (env.episode_length + 1, 3)
+  plan = insert.descent_plan(env)
+  tips = np.asarray(jax.vmap(env.tip_position)(jnp.asarray(path)))
+  np.testing.assert_allclose(tips[:, :2], plan.tip[:, :2] + np.asarray(offset), atol=1e-5)
+  np.testing.assert_allclose(tips[:, 2], plan.tip[:, 2], atol=1e-5)
+  np.testing.assert_allclose(path[0], env.start_q, atol=0.05)  # the start, shifted a few cm
+  # The oracle policy's reference at a step is the path's point of the step ahead.
+  oracle = insert.make_descent_policy(env, plan, oracle=True)
+  np.testing.assert_allclose(np.asarray(oracle(state)) * np.asarray(env_lib.POSITION_RANGE),
+                             path[1], atol=1e-6)
+  assert env_lib.SeaEnv(env_lib.EnvConfig(task="reach")).privileged_path(state) is None
+  # Guided exploration's conditions on `insert` follow it (position mode: the first controller's
+  # actions are the path's link angles at the end of each hold).
+  conds = guided.new_conditions(env, jax.random.PRNGKey(4)[None], 60, 5, guided.GuidedConfig(),
+                                jnp.zeros(1, jnp.int32))
+  reset = env.reset(jax.random.PRNGKey(4))
+  own = np.asarray(env.privileged_path(reset))
+  np.testing.assert_allclose(np.asarray(conds.reference.x[0, :, :3]), own[::5], atol=1e-6)
+  np.testing.assert_allclose(np.asarray(conds.controller.u_bar[0]) * env_lib.POSITION_RANGE,
+                             own[5::5], atol=1e-6)
+
+
+def test_an_agent_initializes_on_the_mjx_backend(env):
+  """Every agent's init runs under `shard_map`, which refuses the device placement inside MJX's
+  `make_data`: the env makes its reset template once, outside any trace (a regression: the
+  learners on `insert` and on `backend='mjx'` failed at init)."""
+  from sea_jax.agents import ddpg
+
+  config = ddpg.DDPGConfig(**{**ddpg.SEA_SETTINGS, "num_envs": 4, "batch_size": 8,
+                              "replay_size": 64, "steps_per_chunk": 1, "num_timesteps": 100})
+  state = jax.jit(ddpg.make_trainer(config, env).init)(jax.random.PRNGKey(0))
+  offsets = np.asarray(state.env_state.info["offset"])
+  assert offsets.shape == (4, 2) and len(np.unique(offsets[:, 0])) == 4
+  np.testing.assert_allclose(np.asarray(state.env_state.pipeline_state.mocap_pos[:, env.block_mocap, :2]),
+                             env._block_pos[:2] + offsets, atol=1e-6)

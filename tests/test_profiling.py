@@ -99,6 +99,16 @@ def test_breakdown_table_names_the_bottleneck():
   table = profiling.format_breakdown([("ddpg seed", result)])
   assert "ddpg seed" in table and table.splitlines()[-1].endswith("update")
   assert "54.5%" in table  # update: 0.6 of the chunk's 1.1 s (chunk and host transfers)
+  assert " - " in table  # no compile phases
+  phased = {**result, "compile_phases_s": {"trace": 1.25, "lower": 0.5, "xla": 3.25}}
+  assert "1.2/0.5/3.2" in profiling.format_breakdown([("ddpg seed", phased)])
+
+
+def test_compile_phases_times_trace_lower_and_xla_and_compiles_the_function():
+  compiled, phases = profiling.compile_phases(lambda x, y: (x * y).sum(), jnp.ones(3),
+                                              jnp.full(3, 2.0), donate_argnums=(0,))
+  assert set(phases) == {"trace", "lower", "xla"} and all(v > 0 for v in phases.values())
+  assert float(compiled(jnp.ones(3), jnp.full(3, 2.0))) == 6.0
 
 
 def test_the_breakdown_benchmark_measures_an_agent_with_its_time_to_solve_settings():
@@ -113,3 +123,6 @@ def test_the_breakdown_benchmark_measures_an_agent_with_its_time_to_solve_settin
   assert set(row["seconds"]) == set(profiling.PIECES) | {"evaluation"}
   assert row["scopes"]["env"] > 0 and row["scopes"]["update"] > 0 and row["eval_s"] > 0
   assert row["bottleneck"] in profiling.PIECES
+  phases = row["compile_phases_s"]
+  assert set(phases) == {"trace", "lower", "xla"}
+  assert row["compile_chunk_s"] == pytest.approx(sum(phases.values()))

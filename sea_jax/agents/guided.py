@@ -24,7 +24,8 @@ One iteration (one episode of every env, all envs in lockstep):
    rollouts, and the fit sees the condition's real parameters, which the nominal model lacks.
 4. C-step (`c_step`): `ilqr.ilqr` on the fitted model with the box limits `[-1, 1]` (Tassa et
    al.'s projected-Newton QP) minimizes the task cost (`condition_cost`: link angles along a
-   quintic to the goal, velocities, the action's deviation from its reference, a heavy final
+   quintic to the goal, or along the env's privileged path of the episode where it has one
+   (`SeaEnv.privileged_path`: on `insert`, the descent onto the hole it displaced), velocities, the action's deviation from its reference, a heavy final
    term) plus the trust region's penalty toward the previous controller,
    `eta / (2 noise^2) |u - u_old(x)|^2`, the KL between the two controllers' Gaussian action
    distributions (of std `noise`) at `x`. GPS's dual step on `eta`, done in parallel: iLQR is
@@ -179,27 +180,36 @@ class Conditions:
 
 
 def reference(env: env_lib.SeaEnv, q0: jax.Array, goal: jax.Array, num_decisions: int,
-              action_repeat: int, duration: float, shape: str = "quintic") -> Reference:
+              action_repeat: int, duration: float, shape: str = "quintic",
+              path: jax.Array | None = None) -> Reference:
   """A condition's reference at its decisions, from its start `q0` and `goal`.
 
   Links along a quintic to the goal over `duration` (`shape='quintic'`), or at the goal
   throughout (`'goal'`, at rest), the base yaw the short way round, or the long way where
-  the short way's target lies outside position mode's reach; motors at the angles that hold
-  them against gravity (`model_based.reference_from_links`, nominal model). The action's
-  reference for decision `k` is the one for the end of its hold, step `(k + 1) action_repeat`:
-  in position mode the link angles over `POSITION_RANGE`, in torque mode the nominal gravity
-  torque over the torque limit.
+  the short way's target lies outside position mode's reach; or along the episode's
+  privileged `path` `[>= num_decisions * action_repeat + 1, 3]` where the env has one
+  (`SeaEnv.privileged_path`: on `insert`, the descent onto the displaced hole; `'goal'`: its
+  last point throughout). Motors at the angles that hold the links against gravity
+  (`model_based.reference_from_links`, nominal model). The action's reference for decision `k`
+  is the one for the end of its hold, step `(k + 1) action_repeat`: in position mode the link
+  angles over `POSITION_RANGE`, in torque mode the nominal gravity torque over the torque limit.
   """
-  target = q0 + env_lib.wrap_error(goal, q0)
-  reach = jnp.asarray(env_lib.POSITION_RANGE[0], target.dtype)
-  yaw = jnp.where(jnp.abs(target[0]) > reach, target[0] - 2 * jnp.pi * jnp.sign(target[0]),
-                  target[0])
-  target = target.at[0].set(yaw)
-  t = jnp.arange(num_decisions * action_repeat + 1) * env.dt
-  if shape == "goal":
-    q = jnp.broadcast_to(target, t.shape + target.shape)
+  steps = num_decisions * action_repeat + 1
+  if path is not None:
+    q = path[:steps]
+    if shape == "goal":
+      q = jnp.broadcast_to(q[-1], q.shape)
   else:
-    q = classical.quintic(q0, target, t, duration)
+    target = q0 + env_lib.wrap_error(goal, q0)
+    reach = jnp.asarray(env_lib.POSITION_RANGE[0], target.dtype)
+    yaw = jnp.where(jnp.abs(target[0]) > reach, target[0] - 2 * jnp.pi * jnp.sign(target[0]),
+                    target[0])
+    target = target.at[0].set(yaw)
+    t = jnp.arange(steps) * env.dt
+    if shape == "goal":
+      q = jnp.broadcast_to(target, t.shape + target.shape)
+    else:
+      q = classical.quintic(q0, target, t, duration)
   x_ref, u_torque = model_based.reference_from_links(env, q)
   ends = jnp.arange(1, num_decisions + 1) * action_repeat
   if env.config.action_mode == "position":
@@ -330,7 +340,8 @@ def new_conditions(env: env_lib.SeaEnv, keys: jax.Array, num_decisions: int, act
   def one(key):
     state = env.reset(key)
     ref = reference(env, state.info["start"], state.info["goal"], num_decisions, action_repeat,
-                    config.cost.reference_duration, config.reference)
+                    config.cost.reference_duration, config.reference,
+                    path=env.privileged_path(state))
     return initial_controller(env, ref), ref
 
   controller, ref = jax.vmap(one)(keys)

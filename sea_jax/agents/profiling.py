@@ -19,7 +19,8 @@ Public API:
   `scoped(name, fn)`: `fn` with its body in the scope `name`.
   `op_scopes(hlo_text) -> {instruction: (opcode, scope)}`; `scope_of(op_name) -> scope`;
   `marked_scopes(fn, *args)`: the scopes a function's lowering uses.
-  `chunk_breakdown(compiled_chunk, state) -> dict`; `breakdown(trainer, state, evaluate_fn)`.
+  `chunk_breakdown(compiled_chunk, state) -> dict`; `breakdown(trainer, state, evaluate_fn)`;
+  `compile_phases(fn, *args)`: a compile timed by phase (trace, lower, XLA).
   `format_breakdown(rows) -> str`: a table of several breakdowns; `bottleneck(result)`.
 """
 
@@ -160,6 +161,21 @@ def _chunk_breakdown(compiled: Any, state: Any) -> tuple[dict[str, Any], Any]:
           "scopes": {k: v / ops_s for k, v in totals.items()}}, output
 
 
+def compile_phases(fn: Callable, *args, donate_argnums: tuple[int, ...] = ()
+                   ) -> tuple[Any, dict[str, float]]:
+  """`jax.jit(fn, donate_argnums=...)` compiled for `args`, and the seconds of each phase of its
+  compilation: `trace` (Python runs `fn` on abstract values into a jaxpr), `lower` (the jaxpr
+  to StableHLO) and `xla` (XLA's passes and code generation, LLVM included)."""
+  t0 = time.perf_counter()
+  traced = jax.jit(fn, donate_argnums=donate_argnums).trace(*args)
+  t1 = time.perf_counter()
+  lowered = traced.lower()
+  t2 = time.perf_counter()
+  compiled = lowered.compile()
+  t3 = time.perf_counter()
+  return compiled, {"trace": t1 - t0, "lower": t2 - t1, "xla": t3 - t2}
+
+
 def breakdown(trainer: Any, state: Any,
               evaluate_fn: Optional[Callable[[Any], Mapping[str, jax.Array]]] = None
               ) -> dict[str, Any]:
@@ -172,14 +188,14 @@ def breakdown(trainer: Any, state: Any,
       `trainer.evaluate_params`.
 
   Returns:
-    `chunk_breakdown`'s figures and `compile_chunk_s`, `host_s` (the transfers between chunks:
+    `chunk_breakdown`'s figures and `compile_chunk_s` (with `compile_phases_s`, its
+    `compile_phases`), `host_s` (the transfers between chunks:
     metrics, env steps and the policy's parameters to the host), `compile_eval_s`, `eval_s`
     (one evaluation), `env_steps_per_chunk`, and `seconds`: `{piece: s}` for one chunk and one
     evaluation: the scopes' fractions of `chunk_s`, `host`, `evaluation`.
   """
-  t0 = time.perf_counter()
-  compiled = jax.jit(trainer.chunk).lower(state).compile()
-  compile_chunk_s = time.perf_counter() - t0
+  compiled, phases = compile_phases(trainer.chunk, state)
+  compile_chunk_s = sum(phases.values())
   out, (new_state, metrics) = _chunk_breakdown(compiled, state)  # the untraced run's output
   t0 = time.perf_counter()
   parallel.to_host(metrics)
@@ -195,7 +211,8 @@ def breakdown(trainer: Any, state: Any,
   eval_s = time.perf_counter() - t0
   seconds = {k: f * out["chunk_s"] for k, f in out["scopes"].items()}
   seconds.update(host=host_s, evaluation=eval_s)
-  return {**out, "compile_chunk_s": compile_chunk_s, "host_s": host_s,
+  return {**out, "compile_chunk_s": compile_chunk_s, "compile_phases_s": phases,
+          "host_s": host_s,
           "compile_eval_s": compile_eval_s, "eval_s": eval_s,
           "env_steps_per_chunk": int(trainer.config.env_steps_per_chunk), "seconds": seconds}
 
@@ -212,13 +229,15 @@ def bottleneck(result: Mapping[str, Any]) -> str:
 def format_breakdown(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
   """A table of `(label, breakdown)` rows: compiles, a chunk's wall time and env steps/s, each
   piece's share of the chunk, one evaluation, and the bottleneck."""
-  head = (f"{'run':<24} {'compile s':>9} {'chunk s':>8} {'env st/s':>10} "
+  head = (f"{'run':<24} {'compile s':>9} {'trace/lower/xla s':>17} {'chunk s':>8} {'env st/s':>10} "
           + " ".join(f"{k:>7}" for k in PIECES) + f" {'eval s':>7} {'ev cmp s':>8}  bottleneck")
   lines = [head, "-" * len(head)]
   for label, r in rows:
     total = r["chunk_s"] + r["host_s"]
     shares = " ".join(f"{100 * r['seconds'][k] / total:>6.1f}%" for k in PIECES)
-    lines.append(f"{label:<24} {r['compile_chunk_s']:>9.1f} {r['chunk_s']:>8.3f} "
+    p = r.get("compile_phases_s")
+    phases = f"{p['trace']:.1f}/{p['lower']:.1f}/{p['xla']:.1f}" if p else "-"
+    lines.append(f"{label:<24} {r['compile_chunk_s']:>9.1f} {phases:>17} {r['chunk_s']:>8.3f} "
                  f"{r['env_steps_per_chunk'] / r['chunk_s']:>10,.0f} {shares} "
                  f"{r['eval_s']:>7.2f} {r['compile_eval_s']:>8.1f}  {bottleneck(r)}")
   return "\n".join(lines)

@@ -667,6 +667,7 @@ class TrainSession:
     result = profiling.breakdown(setup.trainer, state, evaluate_fn)
     if "compile/chunk_s" in last:  # this session's own compile, not the profile's
       result["compile_chunk_s"] = last["compile/chunk_s"]
+      result.pop("compile_phases_s")  # the profile's own compile's, partly from traces cached
     label = f"{self.spec.algo} {self.spec.task}"
     self.console.print(profiling.format_breakdown([(label, result)]), markup=False)
     try:

@@ -334,6 +334,9 @@ class _Backend:
       from sea_jax.sim import fused
       self.module = fused
     self.model = self.module.put_model(m)
+    # The reset template, made here, outside any trace: MJX's `make_data` places its arrays on
+    # a device (`jax.device_put`), which `shard_map` (every agent's init) refuses.
+    self.data = self.module.make_data(self.model)
 
   def with_system(self, idx: model_lib.ArmIndex, sys: SeaSystem, linear: np.ndarray):
     """The backend model with `sys`'s parameters written in (traced values reach the step)."""
@@ -416,6 +419,15 @@ class SeaEnv(Env):
                    final_error=jnp.max(jnp.abs(wrap_error(js["q"], goal))),
                    peak_contact_force=jnp.zeros((), js["q"].dtype))
 
+  def privileged_path(self, state: State) -> jax.Array | None:
+    """Link angles `[T+1, 3]` at the control steps of a path that solves the episode of a reset
+    `state`, from what only a privileged controller knows (GPS's local controllers, an oracle
+    baseline); None where the task's own reference, a quintic from the start to the goal (both
+    in `state.info`), already is one (`seed`, `reach`, `reach-payload`). A hook: the insert task
+    returns its descent onto the episode's displaced hole, which no observation reveals."""
+    del state
+    return None
+
   @property
   def dt(self) -> float:
     return self.config.control_dt
@@ -462,7 +474,7 @@ class SeaEnv(Env):
         place of `env.sys`; None: `env.sys` (and no `info['sys']`).
     """
     idx = self.index
-    data = self._backend.module.make_data(self._backend.model)
+    data = self._backend.data
     qpos = data.qpos.at[idx.q_qpos].set(q0).at[idx.theta_qpos].set(q0)
     data = data.replace(qpos=qpos, qvel=jnp.zeros_like(data.qvel))
     zeros = jnp.zeros(3)

@@ -171,6 +171,7 @@ class InsertEnv(env_lib.SeaEnv):
         raise ValueError(f"insert: the {name} position {p.tolist()} is out of the arm's reach "
                          "(elbow up)")
     self._wrist = None
+    self._descent = None  # `descent_plan`'s (tip, q), made when first needed
     if fx.wrist_sensor:
       sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, model_lib.WRIST_SENSOR)
       self._wrist = int(m.sensor_adr[sid])
@@ -235,6 +236,18 @@ class InsertEnv(env_lib.SeaEnv):
     """Host: `[3]` link angles that put the sphere's centre at `target` `[3]` (from `q_init`)."""
     return np.asarray(_solve_ik_jit(self.geometry, self.ball_body, jnp.asarray(target, float),
                                     jnp.asarray(q_init, float), iterations=20))
+
+  def privileged_path(self, state: State) -> jax.Array:
+    """`[T+1, 3]` link angles of the descent onto the episode's displaced hole: the oracle
+    baseline's path (`make_descent_policy(oracle=True)`: `descent_plan`'s sphere path shifted
+    by `state.info["offset"]`, by inverse kinematics from the nominal path's angles), which
+    GPS's local controllers may follow since they act for one known episode."""
+    if self._descent is None:
+      with jax.ensure_compile_time_eval():  # host work, also when first called under a trace
+        plan = descent_plan(self)
+      self._descent = plan  # host arrays: no tracer is kept
+    tips, qs = (jnp.asarray(a, float) for a in self._descent)
+    return jax.vmap(lambda p, q: shifted_links(self, p, q, state.info["offset"]))(tips, qs)
 
   def hole_xy(self, data) -> jax.Array:
     """`[2]` the (displaced) hole's axis, from the block's mocap position, m."""
@@ -352,13 +365,17 @@ def make_descent_policy(env: InsertEnv, plan: DescentPlan | None = None, oracle:
 
   def policy(state) -> jax.Array:
     k = jnp.minimum(env.step_index(state.pipeline_state) + 1, last)  # the step ahead
-    q_ref = qs[k]
-    if oracle:
-      target = tips[k].at[:2].add(state.info["offset"])
-      q_ref = solve_ik(env.geometry, env.ball_body, target, q_ref, iterations=3)
+    q_ref = shifted_links(env, tips[k], qs[k], state.info["offset"]) if oracle else qs[k]
     return q_ref / scale
 
   return policy
+
+
+def shifted_links(env: InsertEnv, tip: jax.Array, q: jax.Array, offset: jax.Array) -> jax.Array:
+  """`[3]` link angles that put the sphere at `tip` `[3]` shifted by the hole's `offset` `[2]`
+  (Newton from `q`, the angles at `tip`: 3 steps suffice for the few-cm shift)."""
+  target = tip.at[:2].add(jnp.asarray(offset, tip.dtype))
+  return solve_ik(env.geometry, env.ball_body, target, q, iterations=3)
 
 
 def _check_position_mode(env, who: str) -> None:
