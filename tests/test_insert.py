@@ -433,9 +433,8 @@ def test_privileged_path_is_the_oracle_descent_onto_the_displaced_hole(env):
 
 
 def test_an_agent_initializes_on_the_mjx_backend(env):
-  """Every agent's init runs under `shard_map`, which refuses the device placement inside MJX's
-  `make_data`: the env makes its reset template once, outside any trace (a regression: the
-  learners on `insert` and on `backend='mjx'` failed at init)."""
+  """An agent's init (under `shard_map`) on `insert`'s MJX envs: each env its own hole offset,
+  the block's mocap body moved by it."""
   from sea_jax.agents import ddpg
 
   config = ddpg.DDPGConfig(**{**ddpg.SEA_SETTINGS, "num_envs": 4, "batch_size": 8,

@@ -538,6 +538,64 @@ def cast_like(fresh: EnvState, like: EnvState) -> EnvState:
   return jax.tree.map(lambda f, s: f.astype(s.dtype), fresh, like)
 
 
+def make_guided_steps(env: env_lib.SeaEnv, step_env: Env, config: Any, num_decisions: int,
+                      act: Callable, learn: Callable, reset: Callable) -> Callable:
+  """`run_steps(ts) -> (ts, metrics)`: a guided chunk's `steps_per_chunk // num_decisions` GPS
+  iterations of a learner's `TrainState` (one with `rng`, `env_state`, `conditions` and
+  `replay`: DDPG's, demo-dpg's), its per-decision metrics flattened to `[steps_per_chunk]`.
+
+  An iteration: an episode of every env driven by the local controllers (`guided.actions`, the
+  transitions labelled with their actions), then `guided.end_iteration` (the fit, the C-step,
+  the relabelled teachers, the conditions' turnover) and the envs' reset to the new keys.
+
+  Args:
+    env: the `SeaEnv` whose arm state the controllers see.
+    step_env: the env stepped: `env`, or a wrapper of it (demo-dpg's `DMPWrapper`).
+    config: the learner's config (`guided`, `action_repeat`, `steps_per_chunk`).
+    num_decisions: an episode's decisions (`check_guided`).
+    act: `act(ts, x) -> (actor_action, linearized)`: the actor's actions `[E, m]` at the envs
+      (None where no rollout is the actor's) and, for MDGPS's trust region, `(action,
+      jacobian)` at the arm states `x [E, n]` (else `()`).
+    learn: `learn(ts, env_step, rng) -> (ts, step_metrics)`: store the transitions and learn.
+    reset: `reset(ts, keys) -> env_state`: the envs' first states for the reset keys `[E, 2]`.
+  """
+  g = config.guided
+
+  def step(ts, k):
+    rng, k_noise, k_learn = jax.random.split(ts.rng, 3)
+    x = guided_lib.arm_states(env, ts.env_state)
+    actor_action, linearized = act(ts, x)
+    action, teacher = guided_lib.actions(ts.conditions, x, k, g.rollouts, g.noise,
+                                         base.device_rng(k_noise), actor_action,
+                                         g.actor_rollouts)
+    out = guided_env_step(step_env, ts.env_state, action, teacher, k == num_decisions - 1,
+                          config.action_repeat)
+    ts, step_metrics = learn(ts.replace(rng=rng), out, k_learn)
+    return ts, (step_metrics, x, action, linearized)
+
+  def iteration(ts, _):
+    start = ts.replay.position
+    ts, (m, xs, us, linearized) = jax.lax.scan(step, ts, jnp.arange(num_decisions))
+    xs = jnp.concatenate([xs, guided_lib.arm_states(env, ts.env_state)[None]]).swapaxes(0, 1)
+    rng, k_new = jax.random.split(ts.rng)
+    with jax.named_scope(profiling.UPDATE):
+      end = guided_lib.end_iteration(
+          env, ts.conditions, xs, us.swapaxes(0, 1), ts.replay.data.teacher, start,
+          base.device_rng(k_new), config.action_repeat, g,
+          actor=tuple(a.swapaxes(0, 1) for a in linearized) or None)
+    data = ts.replay.data._replace(teacher=end.teacher)
+    env_state = cast_like(reset(ts, end.reset_keys), ts.env_state)
+    ts = ts.replace(conditions=end.conditions, env_state=env_state, rng=rng,
+                    replay=ts.replay._replace(data=data))
+    return ts, {**m, **{k: jnp.broadcast_to(v, (num_decisions,)) for k, v in end.metrics.items()}}
+
+  def run_steps(ts):
+    ts, m = jax.lax.scan(iteration, ts, None, length=config.steps_per_chunk // num_decisions)
+    return ts, jax.tree.map(lambda v: v.reshape((-1,) + v.shape[2:]), m)
+
+  return run_steps
+
+
 def _expand(mask: jax.Array, like: jax.Array) -> jax.Array:
   return jnp.reshape(mask, mask.shape + (1,) * (like.ndim - mask.ndim))
 
@@ -734,51 +792,22 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
       return act(xi), jax.jacfwd(act)(xi)
     return jax.vmap(one)(x, ts.env_state)
 
-  def guided_step(ts: TrainState, k) -> tuple[TrainState, tuple]:
-    """Decision `k` of an iteration: the local controllers act (no auto-reset: the episodes
-    end together at the iteration's end)."""
-    rng, k_noise, k_learn = jax.random.split(ts.rng, 3)
-    x = guided_lib.arm_states(env, ts.env_state)
-    actor_action, linearized = None, ()
+  def guided_act(ts: TrainState, x: jax.Array) -> tuple[Optional[jax.Array], tuple]:
+    """The actor's actions for the actor-driven rollouts, and its linearization for MDGPS."""
     if config.guided.trust_region == "actor":
       with jax.named_scope(profiling.POLICY):
         actor_action, jacobian = actor_linearization(ts, x)
-      linearized = (actor_action, jacobian)
-    elif config.guided.actor_rollouts:
-      with jax.named_scope(profiling.POLICY):
-        actor_action = nets.actor.apply(ts.actor_params,
-                                        normalize(ts.env_state.obs, ts.normalizer))
-    action, teacher = guided_lib.actions(ts.conditions, x, k, config.guided.rollouts,
-                                         config.guided.noise, base.device_rng(k_noise),
-                                         actor_action, config.guided.actor_rollouts)
-    out = guided_env_step(env, ts.env_state, action, teacher, k == num_decisions - 1,
-                          config.action_repeat)
-    ts, step_metrics = record_and_learn(ts.replace(rng=rng), out, k_learn)
-    return ts, (step_metrics, x, action, linearized)
+      return actor_action, (actor_action, jacobian)
+    if not config.guided.actor_rollouts:
+      return None, ()
+    with jax.named_scope(profiling.POLICY):
+      return nets.actor.apply(ts.actor_params, normalize(ts.env_state.obs, ts.normalizer)), ()
 
-  def guided_iteration(ts: TrainState, _) -> tuple[TrainState, dict[str, jax.Array]]:
-    """One GPS iteration: an episode of every env, the C-step, the conditions' turnover."""
-    start = ts.replay.position
-    ts, (m, xs, us, linearized) = jax.lax.scan(guided_step, ts, jnp.arange(num_decisions))
-    xs = jnp.concatenate([xs, guided_lib.arm_states(env, ts.env_state)[None]]).swapaxes(0, 1)
-    rng, k_new = jax.random.split(ts.rng)
-    with jax.named_scope(profiling.UPDATE):
-      end = guided_lib.end_iteration(
-          env, ts.conditions, xs, us.swapaxes(0, 1), ts.replay.data.teacher, start,
-          base.device_rng(k_new), config.action_repeat, config.guided,
-          actor=tuple(a.swapaxes(0, 1) for a in linearized) or None)
-    data = ts.replay.data._replace(teacher=end.teacher)
-    env_state = cast_like(jax.vmap(env.reset)(end.reset_keys), ts.env_state)
-    ts = ts.replace(conditions=end.conditions, env_state=env_state, rng=rng,
-                    replay=ts.replay._replace(data=data))
-    return ts, {**m, **{k: jnp.broadcast_to(v, (num_decisions,)) for k, v in end.metrics.items()}}
-
-  def run_steps(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
-    if not guided:
-      return jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
-    ts, m = jax.lax.scan(guided_iteration, ts, None,
-                         length=config.steps_per_chunk // num_decisions)
-    return ts, jax.tree.map(lambda v: v.reshape((-1,) + v.shape[2:]), m)
+  if guided:
+    run_steps = make_guided_steps(env, env, config, num_decisions, guided_act, record_and_learn,
+                                  lambda ts, keys: jax.vmap(env.reset)(keys))
+  else:
+    run_steps = lambda ts: jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
 
   def local_chunk(ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
     ts, m = run_steps(ts)

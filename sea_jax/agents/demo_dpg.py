@@ -648,46 +648,20 @@ def make_trainer(config: DemoDPGConfig, env: Env, eval_env: Optional[Env] = None
     return ts, step_metrics
 
   # ---------------------------------------------------------------- guided exploration
-  def guided_step(ts: TrainState, k):
-    """Decision `k` of an iteration: the local controllers act (the first `actor_rollouts` of a
-    condition's envs: the actor), every env labelled with its controller's action; no
-    auto-reset (the episodes end together at the iteration's end)."""
-    rng, k_noise, k_learn = jax.random.split(ts.rng, 3)
-    x = guided_lib.arm_states(env, ts.env_state)
-    actor_action = None
-    if config.guided.actor_rollouts:
-      with jax.named_scope(profiling.POLICY):
-        actor_action = mu(ts.actor, ts.env_state.obs)
-    action, teacher = guided_lib.actions(ts.conditions, x, k, config.guided.rollouts,
-                                         config.guided.noise, base.device_rng(k_noise),
-                                         actor_action, config.guided.actor_rollouts)
-    out = ddpg.guided_env_step(train_env, ts.env_state, action, teacher,
-                               k == num_decisions - 1, config.action_repeat)
-    ts, step_metrics = record_and_learn(ts.replace(rng=rng), out, k_learn)
-    return ts, (step_metrics, x, action)
+  def guided_act(ts: TrainState, x: jax.Array) -> tuple[Optional[jax.Array], tuple]:
+    """The actor's actions for the actor-driven rollouts (`DMP + residual`)."""
+    del x  # the actor acts on the wrapper's observation
+    if not config.guided.actor_rollouts:
+      return None, ()
+    with jax.named_scope(profiling.POLICY):
+      return mu(ts.actor, ts.env_state.obs), ()
 
-  def guided_iteration(ts: TrainState, _):
-    """One GPS iteration: an episode of every env, the C-step, the conditions' turnover."""
-    start = ts.replay.position
-    ts, (m, xs, us) = jax.lax.scan(guided_step, ts, jnp.arange(num_decisions))
-    xs = jnp.concatenate([xs, guided_lib.arm_states(env, ts.env_state)[None]]).swapaxes(0, 1)
-    rng, k_new = jax.random.split(ts.rng)
-    with jax.named_scope(profiling.UPDATE):
-      end = guided_lib.end_iteration(env, ts.conditions, xs, us.swapaxes(0, 1),
-                                     ts.replay.data.teacher, start, base.device_rng(k_new),
-                                     config.action_repeat, config.guided)
-    env_state = ddpg.cast_like(with_dmp(jax.vmap(train_env.reset)(end.reset_keys), ts.actor),
-                               ts.env_state)
-    ts = ts.replace(conditions=end.conditions, env_state=env_state, rng=rng,
-                    replay=ts.replay._replace(data=ts.replay.data._replace(teacher=end.teacher)))
-    return ts, {**m, **{k: jnp.broadcast_to(v, (num_decisions,)) for k, v in end.metrics.items()}}
-
-  def run_steps(ts: TrainState):
-    if not guided:
-      return jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
-    ts, m = jax.lax.scan(guided_iteration, ts, None,
-                         length=config.steps_per_chunk // num_decisions)
-    return ts, jax.tree.map(lambda v: v.reshape((-1,) + v.shape[2:]), m)
+  if guided:
+    run_steps = ddpg.make_guided_steps(
+        env, train_env, config, num_decisions, guided_act, record_and_learn,
+        lambda ts, keys: with_dmp(jax.vmap(train_env.reset)(keys), ts.actor))
+  else:
+    run_steps = lambda ts: jax.lax.scan(train_step, ts, None, length=config.steps_per_chunk)
 
   def local_chunk(ts: TrainState):
     ts, m = run_steps(ts)

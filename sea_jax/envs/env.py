@@ -334,8 +334,9 @@ class _Backend:
       from sea_jax.sim import fused
       self.module = fused
     self.model = self.module.put_model(m)
-    # The reset template, made here, outside any trace: MJX's `make_data` places its arrays on
-    # a device (`jax.device_put`), which `shard_map` (every agent's init) refuses.
+    # The reset template, made once, outside any trace: MJX's `make_data` places its arrays on
+    # a device (`jax.device_put`), which an agent's init run eagerly (`shard_map` without
+    # `jit`) refuses.
     self.data = self.module.make_data(self.model)
 
   def with_system(self, idx: model_lib.ArmIndex, sys: SeaSystem, linear: np.ndarray):
