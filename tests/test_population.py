@@ -199,9 +199,15 @@ def test_the_cli_trains_resumes_and_evaluates_a_population(tmp_path, capsys):
   code, _, err = _cli([*CLI_PPO, "--runs-dir", tmp_path, "--name", "pop2", "--max-chunks", 2],
                       capsys)
   assert code == 0, err
-  code, _, err = _cli(["train", "--resume", tmp_path / "pop2"], capsys)
+  code, out, err = _cli(["train", "--resume", tmp_path / "pop2", "--profile"], capsys)
   assert code == 0, err
   assert _rows(tmp_path / "pop2") == rows
+  # --profile of a population: its one chunk program, every member's envs counted.
+  profile = json.loads((tmp_path / "pop2" / session.PROFILE_FILE).read_text())
+  assert profile["run"] == "ppo seed (4 members)" and profile["members"] == 4
+  assert profile["env_steps_per_chunk"] == 4 * 40  # 2 iterations x 4 envs x 5 steps, 4 members
+  assert sum(profile["scopes"].values()) == pytest.approx(1.0) and profile["scopes"]["env"] > 0
+  assert "ppo seed (4 members)" in out
   # --seeds is the run's: a resume may not change it.
   code, _, err = _cli(["train", "--resume", run, "--seeds", "3"], capsys)
   assert code == 2 and "--seeds 3 contradicts the run" in err

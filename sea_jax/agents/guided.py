@@ -123,7 +123,9 @@ class GuidedConfig:
 
   reference: str = "quintic"
   """The cost's reference (`REFERENCES`): 'quintic', the links along a quintic from the start
-  to the goal over `cost.reference_duration`; 'goal', at the goal from the first step. The
+  to the goal over `cost.reference_duration`; 'goal', at the goal from the first step. On a task
+  whose env has a privileged path (`SeaEnv.privileged_path`; `insert`: the descent onto the
+  displaced hole), 'quintic' follows that path and 'goal' holds its last point. The
   quintic's cost at a state depends on the episode's start, which the actor does not observe,
   so the controllers' actions are not a function of the observation until the quintic ends;
   the goal's cost is (its optimal controller is the state's and the goal's alone, up to the

@@ -460,10 +460,6 @@ class TrainSession:
     """
     spec = self.spec
     setup = make_setup(spec)  # before any file is written
-    if self.profile and setup.members is not None:
-      raise ConfigError("--profile times the chunk of one run; it cannot go with a population "
-                        f"of {len(setup.members)} (--seeds/--sweep; profile one member's run "
-                        "instead)")
     self._best_member = None
     t_start = time.monotonic()
     state = initial_state(setup)
@@ -669,6 +665,10 @@ class TrainSession:
       result["compile_chunk_s"] = last["compile/chunk_s"]
       result.pop("compile_phases_s")  # the profile's own compile's, partly from traces cached
     label = f"{self.spec.algo} {self.spec.task}"
+    if setup.members is not None:  # a population's chunk steps every member's envs
+      result["members"] = len(setup.members)
+      result["env_steps_per_chunk"] *= len(setup.members)
+      label += f" ({len(setup.members)} members)"
     self.console.print(profiling.format_breakdown([(label, result)]), markup=False)
     try:
       runs.write_json(run_dir / PROFILE_FILE, {"run": label, **result})
