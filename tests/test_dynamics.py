@@ -122,6 +122,38 @@ def test_gravity_torque_matches_mujoco():
     np.testing.assert_allclose(d.qfrc_bias[idx.theta_dof], 0.0, atol=1e-9)
 
 
+def test_gravity_torque_with_a_traced_geometry_and_body_position_match():
+  # The scalar form folds a concrete geometry's constants and reads a traced one's entries
+  # (a geometry passed through `jit`): the same torques and positions either way.
+  geom = model.arm_geometry(model.make_model())
+  qs = jax.random.uniform(jax.random.PRNGKey(0), (64, 3), minval=-3.0, maxval=3.0)
+  closed = jax.jit(lambda q: dynamics.gravity_torque(geom, q))(qs)
+  traced = jax.jit(dynamics.gravity_torque)(geom, qs)
+  np.testing.assert_allclose(traced, closed, atol=1e-5)
+  body = len(geom.parent) - 1
+  fk = jax.vmap(lambda q: dynamics.body_position(geom, q, body))
+  p_closed = jax.jit(fk)(qs)
+  p_traced = jax.jit(lambda g, q: jax.vmap(lambda qq: dynamics.body_position(g, qq, body))(q))(
+      geom, qs)
+  np.testing.assert_allclose(p_traced, p_closed, atol=1e-6)
+  assert p_closed.shape == (64, 3) and float(jnp.std(p_closed[:, 2])) > 1e-3  # it moves with q
+
+
+def test_wrap_angle_is_the_remainder():
+  x = np.linspace(-50.0, 50.0, 100_001).astype(np.float32)
+  got = np.asarray(dynamics.wrap_angle(jnp.asarray(x)), np.float64)
+  x64 = x.astype(np.float64)
+  exact = np.mod(x64 + np.pi, 2 * np.pi) - np.pi  # the exact remainder of each float32 input
+  err = np.abs(got - exact)
+  err = np.minimum(err, np.abs(err - 2 * np.pi))  # +-pi are the same angle
+  assert err.max() < 8e-6, err.max()  # float32 rounding of a result up to pi
+  assert np.all(np.abs(got) <= np.pi + 1e-6)
+  small = np.abs(x64) < np.pi - 1e-3  # the angle itself where it needs no wrapping
+  np.testing.assert_array_equal(got[small], x64[small])
+  d = jax.vmap(jax.grad(dynamics.wrap_angle))(jnp.asarray(x[::1000]))
+  np.testing.assert_array_equal(np.asarray(d), 1.0)
+
+
 def test_rotor_inertia_is_present():
   """The source paper's simulation lost the rotor inertia; here it must reach the mass matrix."""
   m = model.make_model()

@@ -154,6 +154,19 @@ def test_simulator_applies_the_spring_law(kind, param):
     np.testing.assert_allclose(applied[adr("theta", "dofadr")], -expect, atol=SPRING_ATOL)
 
 
+@pytest.mark.parametrize("action_mode", ["position", "torque"])
+def test_the_batched_step_is_elementwise(action_mode):
+  # No `remainder` (XLA:CPU calls the scalar fmodf per element: it cost the position-mode step a
+  # third of its speed) and no `dot_general` (batched 3x3 products, one slow kernel each) in the
+  # batched env step; the physics and the gravity torque are scalar expressions (`sim.scalar`).
+  e = env_lib.SeaEnv(env_lib.EnvConfig(task="reach", action_mode=action_mode))
+  state = jax.vmap(e.reset)(jax.random.split(jax.random.PRNGKey(0), 4))
+  text = jax.jit(jax.vmap(e.step)).lower(state, jnp.zeros((4, 3))).as_text()
+  assert "stablehlo.sine" not in text and "stablehlo.cosine" not in text
+  assert "stablehlo.remainder" not in text
+  assert "stablehlo.dot_general" not in text
+
+
 def test_brax_contract_shapes_and_finiteness(env):
   keys = jax.random.split(jax.random.PRNGKey(1), 8)
   reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))

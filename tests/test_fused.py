@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from sea_jax.sim import fused
+from sea_jax.sim import scalar
 from sea_jax.sim import model as sea_model
 
 MODEL_DIR = pathlib.Path(__file__).parent / "models"
@@ -365,7 +366,7 @@ def test_make_data_dtypes_shapes_and_no_recompilation(dtype):
 def test_sincos_matches_numpy(dtype):
   x = np.concatenate([np.linspace(-30, 30, 10001), [0.0, np.pi / 4, np.pi / 2, -np.pi, 1e3]])
   x = x.astype(dtype).astype(np.float64)  # exactly representable inputs
-  s, c = jax.jit(fused._sincos)(jnp.asarray(x, dtype))  # pylint: disable=protected-access
+  s, c = jax.jit(scalar.sincos)(jnp.asarray(x, dtype))
   tol = 2e-7 if dtype == "float32" else 1e-15
   np.testing.assert_array_less(np.abs(np.asarray(s, np.float64) - np.sin(x)).max(), tol)
   np.testing.assert_array_less(np.abs(np.asarray(c, np.float64) - np.cos(x)).max(), tol)

@@ -69,7 +69,7 @@ def motor_pd(gains: PDGains, ref: MotorReference, theta: jax.Array, thetavel: ja
       takes the short way).
   """
   err = ref.theta_d - theta
-  wrapped = jnp.mod(err + jnp.pi, 2 * jnp.pi) - jnp.pi
+  wrapped = dynamics.wrap_angle(err)
   err = jnp.where(jnp.asarray(continuous), wrapped, err)
   return gains.kp * err - gains.kd * thetavel + ref.tau_ff
 

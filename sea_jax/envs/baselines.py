@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from sea_jax.control import classical
 from sea_jax.envs import env as env_lib
+from sea_jax.sim import dynamics
 
 
 def make_classical_policy(env, duration: float = 1.5):
@@ -41,7 +42,7 @@ def make_classical_policy(env, duration: float = 1.5):
     target = q0 + env_lib.wrap_error(goal, q0)
     t = (env.step_index(state.pipeline_state) + 1) * env.dt  # reference for the step ahead
     q_d = classical.quintic(q0, target, t, duration)
-    q_d = q_d.at[0].set(jnp.mod(q_d[0] + jnp.pi, 2 * jnp.pi) - jnp.pi)
+    q_d = q_d.at[0].set(dynamics.wrap_angle(q_d[0]))
     return q_d / jnp.asarray(env_lib.POSITION_RANGE, q_d.dtype)
 
   return policy

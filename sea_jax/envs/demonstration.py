@@ -52,6 +52,7 @@ from sea_jax.control import dmp
 from sea_jax.envs import baselines
 from sea_jax.envs import env as env_lib
 from sea_jax.envs import insert
+from sea_jax.sim import dynamics
 
 DEMO_PATH = pathlib.Path(__file__).resolve().parent / "data" / "reach_demo.npz"
 """The demonstration the package ships (`regenerate` writes it)."""
@@ -168,7 +169,7 @@ def retarget(params: dmp.DMPParams, start: jax.Array, goal: jax.Array) -> dmp.DM
 
 
 def _wrap_yaw(q: jax.Array) -> jax.Array:
-  return q.at[..., 0].set(jnp.mod(q[..., 0] + jnp.pi, 2 * jnp.pi) - jnp.pi)
+  return q.at[..., 0].set(dynamics.wrap_angle(q[..., 0]))
 
 
 def advance(params: dmp.DMPParams, state: dmp.DMPState, error: jax.Array, dt: float,

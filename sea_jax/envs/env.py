@@ -61,7 +61,7 @@ from flax import struct
 
 from sea_jax.control import classical
 
-from sea_jax.sim import dynamics, model as model_lib
+from sea_jax.sim import dynamics, model as model_lib, scalar
 from sea_jax.sim import validate
 
 TASKS = ("seed", "reach", "reach-payload", "insert")
@@ -98,8 +98,7 @@ def wrap_error(q: jax.Array, goal: jax.Array) -> jax.Array:
     q, goal: `[..., 3]` link angles and goal, rad.
   """
   e = q - goal
-  yaw = jnp.mod(e[..., 0] + jnp.pi, 2 * jnp.pi) - jnp.pi
-  return e.at[..., 0].set(yaw)
+  return e.at[..., 0].set(dynamics.wrap_angle(e[..., 0]))
 
 
 def success(q: jax.Array, qvel: jax.Array, goal: jax.Array) -> jax.Array:
@@ -574,8 +573,9 @@ class SeaEnv(Env):
     s = self.joint_state(data)
     q = s["q"]
     frac = self.step_index(data).astype(float) / self.config.horizon
+    sin_q, cos_q = scalar.sincos(q)  # vectorized polynomials; XLA:CPU's sin/cos are libm calls
     return jnp.concatenate([
-        wrap_error(q, goal), jnp.sin(q), jnp.cos(q), VELOCITY_SCALE * s["qvel"],
+        wrap_error(q, goal), sin_q, cos_q, VELOCITY_SCALE * s["qvel"],
         self.spring_torques(data, sys) / self._torque_limit, VELOCITY_SCALE * s["thetavel"],
         goal / self._half_width, frac[None],
     ])

@@ -18,6 +18,8 @@ import numpy as np
 from flax import struct
 from jax.typing import ArrayLike
 
+from sea_jax.sim import scalar
+
 SPRING_KINDS = ("linear", "hardening", "softening", "deadzone")
 """Spring laws a joint may have (see `SpringLaw`)."""
 
@@ -309,21 +311,52 @@ def sea_energy(p: SEAJoint, x: jax.Array) -> jax.Array:
           + spring_energy(p.spring, (th - q)[..., None]))
 
 
+_TWO_PI_HI = 6.28125
+_TWO_PI_LO = 2 * np.pi - 6.28125  # 2 pi = hi + lo; k * hi is exact for |k| < 2^16 in float32
+
+
+def wrap_angle(x: jax.Array) -> jax.Array:
+  """`x` wrapped to [-pi, pi] (a continuous joint's angle or angle error), rad.
+
+  `x - 2 pi round(x / 2 pi)` with 2 pi in two parts (Cody-Waite), so the result is within an ulp
+  or so of the exact remainder, and `x` itself where `|x| < pi`. Unlike `jnp.mod`, which XLA:CPU
+  lowers to a scalar `fmodf` call per element, it is a few vectorized multiply-adds. The
+  derivative is 1, as the remainder's.
+  """
+  k = jnp.round(x * (1 / (2 * np.pi)))
+  return (x - k * _TWO_PI_HI) - k * _TWO_PI_LO
+
+
 # --------------------------------------------------------------------------------------------
 # Gravity torque of the arm, for controllers.
 # --------------------------------------------------------------------------------------------
 
 
-def _axis_angle(axis: jax.Array, angle: jax.Array) -> jax.Array:
-  """Rotation matrix of `angle` about the unit `axis` (Rodrigues)."""
+def _axis_angle(axis: scalar.Vec, angle: jax.Array) -> scalar.Mat:
+  """Rotation matrix of `angle` about the unit `axis` (Rodrigues), in scalar form: the axis's
+  zero entries (a hinge about a coordinate axis) fold away."""
   x, y, z = axis
-  c, s = jnp.cos(angle), jnp.sin(angle)
-  C = 1 - c
-  return jnp.array([
-      [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
-      [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
-      [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
-  ])
+  s, c = scalar.sincos(angle)
+  C = scalar.sub(1.0, c)
+  m, a = scalar.mul, scalar.add
+  return ((a(c, m(m(x, x), C)), scalar.sub(m(m(x, y), C), m(z, s)), a(m(m(x, z), C), m(y, s))),
+          (a(m(m(y, x), C), m(z, s)), a(c, m(m(y, y), C)), scalar.sub(m(m(y, z), C), m(x, s))),
+          (scalar.sub(m(m(z, x), C), m(y, s)), a(m(m(z, y), C), m(x, s)), a(c, m(m(z, z), C))))
+
+
+def _row(a: jax.Array, i: int) -> scalar.Vec:
+  """Row `i` of a `[n, 3]` geometry constant: host floats (folded) when it is concrete, traced
+  scalars when it is traced (a geometry passed through `jit`)."""
+  if isinstance(a, jax.core.Tracer):
+    return tuple(a[i, k] for k in range(3))
+  return scalar.cvec(np.asarray(a)[i])
+
+
+def _rows(a: jax.Array, i: int) -> scalar.Mat:
+  """Matrix `i` of a `[n, 3, 3]` geometry constant (see `_row`)."""
+  if isinstance(a, jax.core.Tracer):
+    return tuple(tuple(a[i, r, k] for k in range(3)) for r in range(3))
+  return scalar.cmat(np.asarray(a)[i])
 
 
 def _quat_mat(q: np.ndarray) -> np.ndarray:
@@ -401,25 +434,28 @@ def potential_energy(geom: ArmGeometry, q: jax.Array) -> jax.Array:
     q: `[n]` link angles.
   """
   pos, rot = _body_frames(geom, q)
+  gravity = _row(geom.gravity[None], 0)
   u = 0.0
   for b in range(1, len(geom.parent)):
-    com = pos[b] + rot[b] @ geom.body_ipos[b]
-    u = u - geom.body_mass[b] * jnp.dot(geom.gravity, com)
-  return u
+    com = scalar.vadd(pos[b], scalar.matvec(rot[b], _row(geom.body_ipos, b)))
+    u = scalar.sub(u, scalar.mul(geom.body_mass[b], scalar.dot(gravity, com)))
+  return jnp.asarray(u, q.dtype)
 
 
 def _body_frames(geom: ArmGeometry, q: jax.Array) -> tuple[list, list]:
-  """Per body, the world position `[3]` and rotation `[3, 3]` of its frame at link angles `q`."""
+  """Per body, the world position (a vector) and rotation (a matrix) of its frame at link angles
+  `q`, in `sea_jax.sim.scalar`'s form: batched, only elementwise operations (no `[3, 3]` matrix
+  products, which `vmap` would make batched `dot` kernels)."""
   pos = [None] * len(geom.parent)
   rot = [None] * len(geom.parent)
   for b, p in enumerate(geom.parent):  # tree order: parents come first
     if b == 0:
-      pos[0], rot[0] = jnp.zeros(3, q.dtype), jnp.eye(3, dtype=q.dtype)
+      pos[0], rot[0] = scalar.ZERO3, scalar.EYE3
       continue
-    R = rot[p] @ geom.body_rot[b]
+    R = scalar.matmul(rot[p], _rows(geom.body_rot, b))
     if geom.joint_slot[b] >= 0:
-      R = R @ _axis_angle(geom.axis[b], q[geom.joint_slot[b]])
-    pos[b] = pos[p] + rot[p] @ geom.body_pos[b]
+      R = scalar.matmul(R, _axis_angle(_row(geom.axis, b), q[geom.joint_slot[b]]))
+    pos[b] = scalar.vadd(pos[p], scalar.matvec(rot[p], _row(geom.body_pos, b)))
     rot[b] = R
   return pos, rot
 
@@ -438,7 +474,7 @@ def body_position(geom: ArmGeometry, q: jax.Array, body: int) -> jax.Array:
   Returns:
     `[3]` position. A mocap body is at its model position here, not its `mocap_pos`.
   """
-  return _body_frames(geom, q)[0][body]
+  return jnp.stack([jnp.asarray(x, q.dtype) for x in _body_frames(geom, q)[0][body]])
 
 
 def gravity_torque(geom: ArmGeometry, q: jax.Array) -> jax.Array:

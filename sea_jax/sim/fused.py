@@ -57,8 +57,7 @@ that one).
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Sequence, Union
+from typing import Sequence
 
 import jax
 import jax.extend
@@ -68,149 +67,15 @@ import numpy as np
 from flax import struct
 from jax.typing import ArrayLike
 
-# ----------------------------------------------------------------------------------------------
-# Trace-time scalar algebra. A scalar is a Python float (a constant of the tree, folded here) or a
-# traced array (a `[]`-shaped value, `[num_envs]` under vmap). Vectors are tuples of 3 scalars,
-# matrices tuples of 3 rows, spatial vectors pairs (angular, linear) of vectors.
-# ----------------------------------------------------------------------------------------------
-
-Scalar = Union[float, jax.Array]
-Vec = tuple  # (Scalar, Scalar, Scalar)
-Mat = tuple  # (Vec, Vec, Vec), rows
-
-
-def _const(x) -> bool:
-  return isinstance(x, (int, float))
-
-
-def _add(a: Scalar, b: Scalar) -> Scalar:
-  if _const(a) and _const(b):
-    return a + b
-  if _const(a) and a == 0:
-    return b
-  if _const(b) and b == 0:
-    return a
-  return a + b
-
-
-def _sub(a: Scalar, b: Scalar) -> Scalar:
-  if _const(a) and _const(b):
-    return a - b
-  if _const(b) and b == 0:
-    return a
-  if _const(a) and a == 0:
-    return -b
-  return a - b
-
-
-def _mul(a: Scalar, b: Scalar) -> Scalar:
-  if _const(a) and _const(b):
-    return a * b
-  for c, x in ((a, b), (b, a)):
-    if _const(c):
-      if c == 0:
-        return 0.0
-      if c == 1:
-        return x
-      if c == -1:
-        return -x
-  return a * b
-
-
-def _sum(*xs: Scalar) -> Scalar:
-  out = 0.0
-  for x in xs:
-    out = _add(out, x)
-  return out
-
-
-def _dot(u: Vec, v: Vec) -> Scalar:
-  return _sum(*(_mul(a, b) for a, b in zip(u, v)))
-
-
-def _vadd(u: Vec, v: Vec) -> Vec:
-  return tuple(_add(a, b) for a, b in zip(u, v))
-
-
-def _vsub(u: Vec, v: Vec) -> Vec:
-  return tuple(_sub(a, b) for a, b in zip(u, v))
-
-
-def _vscale(u: Vec, s: Scalar) -> Vec:
-  return tuple(_mul(a, s) for a in u)
-
-
-def _cross(u: Vec, v: Vec) -> Vec:
-  return (_sub(_mul(u[1], v[2]), _mul(u[2], v[1])),
-          _sub(_mul(u[2], v[0]), _mul(u[0], v[2])),
-          _sub(_mul(u[0], v[1]), _mul(u[1], v[0])))
-
-
-def _matvec(R: Mat, v: Vec) -> Vec:
-  return tuple(_dot(row, v) for row in R)
-
-
-def _matmul(A: Mat, B: Mat) -> Mat:
-  cols = tuple(zip(*B))
-  return tuple(tuple(_dot(row, col) for col in cols) for row in A)
-
-
-def _sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """`(sin x, cos x)` as polynomials, within 1-2 ulp of `jnp.sin`, `jnp.cos` for |x| < 1e4.
-
-  XLA:CPU lowers `sin` and `cos` to scalar libm calls (about 40 times the cost of a vectorized
-  multiply-add here), which would be a third of the step. This is Cephes' `sinf`/`cosf` (float32)
-  and `sin`/`cos` (float64): reduction to `r = x - k pi/2`, `|r| <= pi/4`, in three parts
-  (Cody-Waite), minimax polynomials in `r`, and the quadrant `k mod 4` by selects.
-  """
-  if x.dtype == jnp.float64:
-    p1, p2, p3 = 1.57079632673412561417e+00, 6.07710050650619224932e-11, 2.02226624879595063154e-21
-    sc = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
-          -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
-    cc = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
-          2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
-  else:
-    p1, p2, p3 = 1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8
-    sc = (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1)
-    cc = (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2)
-  k = jnp.round(x * (2 / math.pi))
-  r = ((x - k * p1) - k * p2) - k * p3
-  z = r * r
-  ps, pc = sc[0], cc[0]
-  for a in sc[1:]:
-    ps = ps * z + a
-  for a in cc[1:]:
-    pc = pc * z + a
-  s = r + r * z * ps
-  c = 1.0 - 0.5 * z + z * z * pc
-  quadrant = k - 4.0 * jnp.floor(k * 0.25)  # k mod 4, in {0, 1, 2, 3}
-  odd = (quadrant == 1.0) | (quadrant == 3.0)
-  sin = jnp.where(odd, c, s)
-  cos = jnp.where(odd, s, c)
-  sin = jnp.where(quadrant >= 2.0, -sin, sin)
-  cos = jnp.where((quadrant == 1.0) | (quadrant == 2.0), -cos, cos)
-  return sin, cos
-
-
-_ZERO3 = (0.0, 0.0, 0.0)
-_EYE3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
-
-
-def _clean(x: float) -> float:
-  """A host constant with round-off snapped to 0 and +-1, so the folding above sees exact values."""
-  x = float(x)
-  for c in (0.0, 1.0, -1.0):
-    if abs(x - c) < 1e-12:
-      return c
-  return x
-
-
-def _cvec(v) -> Vec:
-  return tuple(_clean(x) for x in v)
-
-
-def _cmat(R) -> Mat:
-  return tuple(_cvec(row) for row in np.asarray(R).reshape(3, 3))
+# The scalar algebra of the step (`sea_jax.sim.scalar`), under the short private names the step
+# is written in.
+from sea_jax.sim.scalar import EYE3 as _EYE3, ZERO3 as _ZERO3, Mat, Scalar, Vec
+from sea_jax.sim.scalar import add as _add, add_all as _sum, cmat as _cmat
+from sea_jax.sim.scalar import clean as _clean, const as _const, cross as _cross
+from sea_jax.sim.scalar import cvec as _cvec, dot as _dot, matmul as _matmul
+from sea_jax.sim.scalar import matvec as _matvec, mul as _mul, sincos as _sincos
+from sea_jax.sim.scalar import sub as _sub, vadd as _vadd, vscale as _vscale
+from sea_jax.sim.scalar import vsub as _vsub
 
 
 def _quat2mat(q) -> np.ndarray:
