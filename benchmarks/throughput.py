@@ -10,6 +10,9 @@ time. Rows (`--backends`):
 - `mjx`: the same with the settings that measured fastest without changing the arm's physics
   (see `MJX_SETTINGS` and `--experiments`).
 - `fused`: `jit(vmap(scan of 10 fused.step))` (sea_jax.sim.fused), float32.
+- `fused-plain`: the same without the partitioner (`put_model(m, partition=False)`): XLA fuses
+  the step as it likes. The partitioner's cost model is XLA:CPU's; on a GPU, where a kernel
+  launch costs more and recomputation less, this row says whether it still pays.
 - `env-mjx`, `env-fused`: `jit(vmap(SeaEnv.step))` with the default EnvConfig (position actions
   through the internal PD, rewards, metrics) on each backend.
 
@@ -43,7 +46,8 @@ import tyro
 from sea_jax.sim import fused
 from sea_jax.sim import model as model_lib
 
-BACKENDS = ("native", "mjx-naive", "mjx", "fused", "env-mjx", "env-fused")
+BACKENDS = ("native", "mjx-naive", "mjx", "fused", "fused-plain", "env-mjx", "env-fused")
+DEFAULT_BACKENDS = tuple(b for b in BACKENDS if b != "fused-plain")  # 10x slower on CPU
 SUBSTEPS = 10  # physics steps per control step, as TASK_SPEC's env
 
 
@@ -53,8 +57,9 @@ class BenchConfig:
 
   num_envs: tuple[int, ...] = (1, 64, 256, 1024, 4096, 16384)
   """Numbers of envs stepped together."""
-  backends: tuple[str, ...] = BACKENDS
-  """Rows to measure: native, mjx-naive, mjx, fused, env-mjx, env-fused."""
+  backends: tuple[str, ...] = DEFAULT_BACKENDS
+  """Rows to measure: native, mjx-naive, mjx, fused, fused-plain, env-mjx, env-fused (all but
+  fused-plain by default)."""
   seconds: float = 1.0
   """Length of one timing window, s."""
   repeats: int = 3
@@ -248,10 +253,10 @@ def bench_mjx(arm: model_lib.ArmConfig, n: int, cfg: BenchConfig, settings: dict
 
 
 def bench_fused(arm: model_lib.ArmConfig, n: int, cfg: BenchConfig, substeps: int = SUBSTEPS,
-                settings: dict | None = None, dtype=jnp.float32) -> dict:
+                settings: dict | None = None, dtype=jnp.float32, partition: bool = True) -> dict:
   m = _mjx_model(model_lib.make_model(arm), settings)
   rng = np.random.default_rng(0)
-  model = fused.put_model(m)
+  model = fused.put_model(m, partition=partition)
   d0 = fused.make_data(model)
   data = jax.vmap(lambda q: d0.replace(qpos=q))(jnp.asarray(_initial_qpos(m, n, rng), dtype))
   ctrl = jnp.asarray(_torques(m, n, rng), dtype)
@@ -399,8 +404,8 @@ def main(cfg: BenchConfig) -> None:
         r = bench_mjx(arm, n, cfg, None)
       elif backend == "mjx":
         r = bench_mjx(arm, n, cfg, MJX_SETTINGS)
-      elif backend == "fused":
-        r = bench_fused(arm, n, cfg)
+      elif backend in ("fused", "fused-plain"):
+        r = bench_fused(arm, n, cfg, partition=backend == "fused")
       else:
         r = bench_env(backend[4:], n, cfg)
       row = {"backend": backend, "num_envs": n, **r,

@@ -5,9 +5,11 @@ and a smoke run that must print its table, write its JSON where `--out` says (a 
 directory, never `benchmarks/results/`) and report rates above zero.
 """
 
+import ast
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -46,10 +48,12 @@ def test_help_lists_the_options(script, flags):
 def test_throughput_quick_run(tmp_path, results_untouched):
   out = tmp_path / "throughput.json"
   res = _run(str(BENCH / "throughput.py"), "--quick", "--num-envs", "8", "--backends", "native",
-             "fused", "--out", str(out))
+             "fused", "fused-plain", "--out", str(out))
   result = json.loads(out.read_text())
   # The explicit size is kept under --quick, one row per backend, each with a real rate.
-  assert [(r["backend"], r["num_envs"]) for r in result["rows"]] == [("native", 8), ("fused", 8)]
+  assert [(r["backend"], r["num_envs"]) for r in result["rows"]] == [
+      ("native", 8), ("fused", 8), ("fused-plain", 8)]
+  assert all(r["finite"] for r in result["rows"])
   for row in result["rows"]:
     assert row["physics_steps_per_s"] > 0 and row["env_steps_per_s"] > 0, row
     assert row["env_steps_per_s"] == pytest.approx(row["physics_steps_per_s"] / 10)
@@ -108,3 +112,45 @@ def test_roofline_counts_the_kernels_and_bounds_the_step_by_its_traffic(tmp_path
   assert row["xla_traffic_bound_physics_steps_per_s"] < row["roofline_physics_steps_per_s"]
   assert row["achieved_bytes_per_s"] == pytest.approx(
       row["measured_physics_steps_per_s"] * row["xla_bytes_per_env_step"])
+
+
+def _gpu_steps() -> list[list[str]]:
+  """The Python commands of `benchmarks/gpu.sh`'s steps, as argument lists (shell variables as
+  they are written)."""
+  text = (BENCH / "gpu.sh").read_text().replace("\\\n", " ")
+  steps = []
+  for line in text.splitlines():
+    if line.startswith("step ") and "python3" in line:
+      steps.append(line.split("python3", 1)[1].split())
+  return steps
+
+
+def test_the_gpu_script_refuses_a_bad_argument_and_pins_the_project_versions():
+  res = subprocess.run(["bash", str(BENCH / "gpu.sh"), "--fast"], capture_output=True, text=True,
+                       timeout=60)
+  assert res.returncode == 2 and res.stderr.strip().count("\n") == 0, res
+  assert "'--fast'" in res.stderr and "--smoke" in res.stderr
+  # The wheels it carries to the GPU machine are the versions pyproject.toml pins.
+  pyproject = (ROOT / "pyproject.toml").read_text()
+  script = (BENCH / "gpu.sh").read_text()
+  for name in ("mujoco", "mujoco-mjx", "brax"):
+    pin = next(l.strip().strip('",') for l in pyproject.splitlines()
+               if l.strip().startswith(f'"{name}=='))
+    assert re.search(rf'(^|[\s"]){re.escape(pin)}([\s"]|$)', script), (pin, "not in gpu.sh")
+
+
+def test_every_gpu_step_names_a_benchmark_and_options_it_has():
+  steps = _gpu_steps()
+  assert [s[0] for s in steps] == ["benchmarks/throughput.py", "benchmarks/time_to_solve.py",
+                                   "benchmarks/population.py"]
+  tree = ast.parse((BENCH / "throughput.py").read_text())
+  backends = next(ast.literal_eval(n.value) for n in tree.body if isinstance(n, ast.Assign)
+                  and getattr(n.targets[0], "id", None) == "BACKENDS")
+  for argv in steps:
+    help_text = _run(str(ROOT / argv[0]), "--help", timeout=120).stdout
+    for flag in (a for a in argv[1:] if a.startswith("--")):
+      assert flag in help_text, (argv[0], flag)
+    if argv[0].endswith("throughput.py"):  # the backends it names exist
+      names = argv[argv.index("--backends") + 1:]
+      names = names[:next((i for i, a in enumerate(names) if a.startswith("--")), len(names))]
+      assert names and set(names) <= set(backends), names

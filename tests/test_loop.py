@@ -114,7 +114,15 @@ def test_ctrl_c_inside_a_running_chunk_leaves_the_loop_at_once():
   def handler(signum, frame):
     raise Abort
 
-  trainer = toy_trainer(ToyConfig(num_timesteps=10, eval_every=0, work=1500))  # a ~1.5 s chunk
+  # A chunk of about 1.5 s on this machine: the cost of one unit of work measured first (a fixed
+  # work count took 1.5 s on one machine and 15 s on a slower one).
+  probe = toy_trainer(ToyConfig(num_timesteps=10, eval_every=0, work=40))
+  probe_chunk = jax.jit(probe.chunk).lower(probe.init(None)).compile()
+  jax.block_until_ready(probe_chunk(probe.init(None)))
+  t0 = time.monotonic()
+  jax.block_until_ready(probe_chunk(probe.init(None)))
+  work = max(40, int(1.5 / ((time.monotonic() - t0) / 40)))
+  trainer = toy_trainer(ToyConfig(num_timesteps=10, eval_every=0, work=work))
   t_chunk = {}
 
   def on_phase(name):

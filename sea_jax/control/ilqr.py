@@ -59,7 +59,7 @@ import numpy as np
 from flax import struct
 from jax.typing import ArrayLike
 
-from sea_jax.sim import validate
+from sea_jax.sim import batching, validate
 
 
 class DynamicsFn(Protocol):
@@ -525,7 +525,7 @@ def ilqr(dynamics: DynamicsFn, cost: Cost, x0: ArrayLike,
              mu=jnp.asarray(config.mu_init, dtype), dmu=jnp.ones((), dtype), iteration=zero,
              done=jnp.zeros((), bool), converged=jnp.zeros((), bool), gains=start.K, rng=rng,
              linearizations=zero, forward_passes=zero)
-  s = jax.lax.while_loop(cond, body, s)
+  s = jax.lax.while_loop(cond, body, batching.batched_like(s, x0[0]))
 
   # The controller's gains: a backward pass at the final trajectory (its derivatives are current),
   # with mu raised until Q_uu is positive definite everywhere.

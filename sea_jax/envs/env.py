@@ -61,7 +61,7 @@ from flax import struct
 
 from sea_jax.control import classical
 
-from sea_jax.sim import dynamics, model as model_lib, scalar
+from sea_jax.sim import batching, dynamics, model as model_lib, scalar
 from sea_jax.sim import validate
 
 TASKS = ("seed", "reach", "reach-payload", "insert")
@@ -528,7 +528,10 @@ class SeaEnv(Env):
         data = data.replace(qvel=qvel, qpos=qpos + cfg.arm.timestep * qvel)
       return data, ctrl
 
-    data, ctrls = jax.lax.scan(substep, state.pipeline_state, None, length=cfg.substeps)
+    # The carry batched from the start (its ctrl and qacc become batched in the body): under
+    # vmap the substep, the physics step, is then batched once, not once per pass.
+    data, ctrls = jax.lax.scan(substep, batching.batched_like(state.pipeline_state, a[0]), None,
+                               length=cfg.substeps)
     ctrl = ctrls[-1]
 
     ok = (jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))

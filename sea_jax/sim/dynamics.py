@@ -10,6 +10,7 @@ stiffness, `J` rotor inertia, `M` link inertia, `delta = theta - q` the spring d
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import jax
@@ -489,13 +490,44 @@ def gravity_torque(geom: ArmGeometry, q: jax.Array) -> jax.Array:
   Returns:
     `[..., n]` gravity torque.
   """
-  return _gravity_torque(geom, q)
+  static = _static_geometry(geom)
+  if static is None:  # a traced geometry (e.g. passed through `jit`): its entries stay traced
+    return _gravity_torque(geom, q)
+  return _gravity_torque_static(static, q)
+
+
+def _static_geometry(geom: ArmGeometry):
+  """A concrete geometry as a hashable tuple of host floats (None if any field is traced)."""
+  fields = ("body_pos", "body_rot", "body_ipos", "axis", "body_mass", "gravity")
+  values = [getattr(geom, f) for f in fields]
+  if any(isinstance(v, jax.core.Tracer) for v in values):
+    return None
+  flat = lambda a: tuple(np.asarray(a, np.float64).ravel().tolist())
+  return (geom.parent, geom.joint_slot, *((np.shape(v), flat(v)) for v in values))
+
+
+def _host_geometry(static) -> ArmGeometry:
+  parent, slot, *arrays = static
+  values = [np.asarray(v, np.float64).reshape(shape) for shape, v in arrays]
+  values[4] = tuple(float(m) for m in values[4])  # body_mass: Python floats (weakly typed)
+  return ArmGeometry(parent, slot, *values)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _gravity_torque_static(static, q: jax.Array) -> jax.Array:
+  # Behind a `jit` of a fixed function with the geometry as a static argument: its constants
+  # fold into the scalar expressions (a hinge about z, a zero offset: no operation), and tracing
+  # it again with the same geometry and shapes (every env step, every new env) reuses JAX's
+  # cached jaxpr of the gradient.
+  return _gravity_torque_of(_host_geometry(static), q)
 
 
 @jax.jit
 def _gravity_torque(geom: ArmGeometry, q: jax.Array) -> jax.Array:
-  # Behind a `jit` of a fixed function: tracing it again with the same geometry structure and
-  # shapes (every env step, every new env) reuses JAX's cached jaxpr of the gradient.
+  return _gravity_torque_of(geom, q)
+
+
+def _gravity_torque_of(geom: ArmGeometry, q: jax.Array) -> jax.Array:
   fn = jax.grad(lambda qq: potential_energy(geom, qq))
   for _ in range(q.ndim - 1):
     fn = jax.vmap(fn)
