@@ -68,9 +68,12 @@ def test_a_member_is_the_run_alone_up_to_float32_rounding(runs):
       pytest.approx(v) for v in (0.05, 0.05, 1e-3, 1e-3)]
   # Its metrics under member/1/..., the medians under the plain names.
   mine = population.member_metrics(pop_metrics, 1)
-  for name in ("train/policy_loss", "train/entropy_loss", "eval/episode_reward",
-               "eval/final_error_median"):
-    assert mine[name] == pytest.approx(alone_metrics[name], rel=1e-3, abs=1e-5)
+  # The losses to float32 rounding; the evaluation to 1%: it is a closed loop of 500 control
+  # steps of an unstable arm from parameters that agree to float32 rounding, which it amplifies
+  # (the median final error moved 0.1% when the env step's arithmetic was reordered).
+  for name, rel in (("train/policy_loss", 1e-3), ("train/entropy_loss", 1e-3),
+                    ("eval/episode_reward", 1e-2), ("eval/final_error_median", 1e-2)):
+    assert mine[name] == pytest.approx(alone_metrics[name], rel=rel, abs=1e-5), name
   members = [population.member_metrics(pop_metrics, i) for i in range(4)]
   assert pop_metrics["eval/final_error_median"] == pytest.approx(
       np.median([m["eval/final_error_median"] for m in members]), rel=1e-6)
