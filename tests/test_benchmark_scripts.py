@@ -120,6 +120,7 @@ def _gpu_steps() -> list[list[str]]:
   text = (BENCH / "gpu.sh").read_text().replace("\\\n", " ")
   steps = []
   for line in text.splitlines():
+    line = line.strip()
     if line.startswith("step ") and "python3" in line:
       steps.append(line.split("python3", 1)[1].split())
   return steps
