@@ -101,6 +101,9 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
                      should_evaluate=should_evaluate, on_phase=on_phase)
   loop.run_chunks(run, hooks=hooks, evaluate_fn=evaluate_fn, eval_at_start=False)
   record["finished_s"] = now()
+  # No evaluation before the cap (a cap shorter than start-up and compile): the keys, empty.
+  record.setdefault("compile_chunk_s", None)
+  record.setdefault("compile_eval_s", None)
   record["solved_at_s"] = [solved_at.get(i) for i in range(len(seeds))]
   record["all_solved_s"] = max(solved_at.values()) if len(solved_at) == len(seeds) else None
   sps = [p["sps"] for p in record["curve"] if p["sps"]]
