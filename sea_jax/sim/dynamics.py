@@ -496,10 +496,12 @@ def gravity_torque(geom: ArmGeometry, q: jax.Array) -> jax.Array:
   return _gravity_torque_static(static, q)
 
 
+_GEOMETRY_ARRAYS = ("body_pos", "body_rot", "body_ipos", "axis", "body_mass", "gravity")
+
+
 def _static_geometry(geom: ArmGeometry):
   """A concrete geometry as a hashable tuple of host floats (None if any field is traced)."""
-  fields = ("body_pos", "body_rot", "body_ipos", "axis", "body_mass", "gravity")
-  values = [getattr(geom, f) for f in fields]
+  values = [getattr(geom, f) for f in _GEOMETRY_ARRAYS]
   if any(isinstance(v, jax.core.Tracer) for v in values):
     return None
   flat = lambda a: tuple(np.asarray(a, np.float64).ravel().tolist())
@@ -508,9 +510,10 @@ def _static_geometry(geom: ArmGeometry):
 
 def _host_geometry(static) -> ArmGeometry:
   parent, slot, *arrays = static
-  values = [np.asarray(v, np.float64).reshape(shape) for shape, v in arrays]
-  values[4] = tuple(float(m) for m in values[4])  # body_mass: Python floats (weakly typed)
-  return ArmGeometry(parent, slot, *values)
+  fields = {f: np.asarray(v, np.float64).reshape(shape)
+            for f, (shape, v) in zip(_GEOMETRY_ARRAYS, arrays)}
+  fields["body_mass"] = tuple(float(m) for m in fields["body_mass"])  # weakly typed floats
+  return ArmGeometry(parent=parent, joint_slot=slot, **fields)
 
 
 @functools.partial(jax.jit, static_argnums=0)
