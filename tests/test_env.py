@@ -129,10 +129,11 @@ def test_simulator_applies_the_spring_law(kind, param):
   cfg = env_lib.EnvConfig(task="seed", action_mode="torque", substeps=1, backend="mjx", arm=model.ArmConfig(
       spring_kind=(kind,) * 3, spring_param=(param,) * 3))
   e = env_lib.SeaEnv(cfg)
-  s = e.reset(jax.random.PRNGKey(0))
+  s = jax.jit(e.reset)(jax.random.PRNGKey(0))
   m = e.mj_model
   adr = lambda kind, attr: jnp.array([getattr(m.joint(f"{kind}{i}"), attr)[0] for i in "123"])
   q = jnp.array([0.2, -0.5, 0.4])
+  assert not np.any(np.asarray(s.pipeline_state.qvel))
 
   @jax.jit
   def applied_force(sign):
@@ -140,12 +141,11 @@ def test_simulator_applies_the_spring_law(kind, param):
     data = s.pipeline_state.replace(qpos=s.pipeline_state.qpos.at[adr("q", "qposadr")].set(q)
                                     .at[adr("theta", "qposadr")].set(theta))
     # What the simulator applies: passive force (tendon springs) plus applied force (nonlinear
-    # laws), at rest so that damping contributes nothing.
-    stepped = e.step(s.replace(pipeline_state=data), jnp.zeros(3))
-    fwd = mjx.forward(e._backend.with_system(e.index, e.sys, e._linear),
-                      stepped.pipeline_state.replace(qpos=data.qpos,
-                                                     qvel=jnp.zeros_like(data.qvel)))
-    return fwd.qfrc_passive + stepped.pipeline_state.qfrc_applied
+    # laws), at rest so that damping contributes nothing. `mjx.step` runs `forward` at the
+    # state it starts from (these positions, zero velocity) and keeps its passive force, so the
+    # stepped data's `qfrc_passive` is the spring force at `data` (one substep).
+    stepped = e.step(s.replace(pipeline_state=data), jnp.zeros(3)).pipeline_state
+    return stepped.qfrc_passive + stepped.qfrc_applied
 
   for sign in (1.0, -1.0):  # both sides of rest; one compilation
     expect = sign * np.array(SPRING_CASES[(kind, param)])
