@@ -61,9 +61,30 @@ def run_local(code: str, out: os.PathLike | str, devices: int, timeout: float) -
   assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
 
 
+# Prefixed to a two-process worker: both processes find the test session's cache entries under the
+# same keys. JAX keys an entry by, among others, the serialized topology of the program's devices
+# (`jax._src.cache_key._hash_accelerator_config`), which on CPU differs between the processes of
+# one job: process 1 never found what process 0 wrote (only process 0 writes) and compiled every
+# program on every run. The devices' global ids, processes and kinds, which both processes see
+# alike, identify the topology as well; the executable process 1 loads is the one process 0
+# compiled for the same program and device assignment (what `jax_share_binary_between_hosts`
+# sends between processes).
+SAME_CACHE_KEYS_IN_EVERY_PROCESS = """
+from jax._src import cache_key as _cache_key
+assert callable(getattr(_cache_key, "_hash_accelerator_config", None)), "jax changed its cache key"
+def _hash_devices_alike(hash_obj, devices):
+  for d in devices.flat:
+    hash_obj.update(f"{d.platform}:{d.device_kind}:{d.id}:{d.process_index};".encode())
+_cache_key._hash_accelerator_config = _hash_devices_alike
+del _cache_key, _hash_devices_alike
+"""
+
+
 def run_two_processes(code: str, out_dir: pathlib.Path, timeout: float) -> list[pathlib.Path]:
   """Runs `code` as processes 0 and 1 of a `jax.distributed` job on 127.0.0.1 (one device each,
-  argv: process id, port); fails the test if either fails. Returns their `OUT` files."""
+  argv: process id, port; with `SAME_CACHE_KEYS_IN_EVERY_PROCESS` run first); fails the test if
+  either fails. Returns their `OUT` files."""
+  code = SAME_CACHE_KEYS_IN_EVERY_PROCESS + code
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
