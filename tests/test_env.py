@@ -403,3 +403,30 @@ def test_double_precision_env_keeps_its_state_types():
     assert dtypes(after) == dtypes(state)
     assert {str(x.dtype) for x in jax.tree.leaves(state) if jnp.issubdtype(x.dtype, jnp.floating)
             } == {"float64"}
+
+
+def _physics_calls(e: env_lib.SeaEnv) -> list:
+  """The inner jaxprs of the nested `jit(step)` calls in the jaxpr of `e.step` (scans walked)."""
+  state = jax.eval_shape(e.reset, jax.random.PRNGKey(0))
+  found = []
+
+  def walk(jaxpr):
+    for eqn in jaxpr.eqns:
+      if eqn.primitive.name in ("jit", "pjit") and eqn.params.get("name") == "step":
+        found.append(eqn.params["jaxpr"])
+      for value in eqn.params.values():
+        inner = getattr(value, "jaxpr", value)
+        if hasattr(inner, "eqns"):
+          walk(inner)
+
+  walk(jax.make_jaxpr(e.step)(state, jnp.zeros(3)).jaxpr)
+  return found
+
+
+def test_every_env_of_an_arm_reuses_one_traced_physics_step():
+  # The physics step is a nested jit (`env._jitted_step`): traced once per model structure and
+  # shapes, its jaxpr is the same object in the step of every env of the arm, in either mode.
+  a = _physics_calls(env_lib.SeaEnv(env_lib.EnvConfig(task="reach")))
+  b = _physics_calls(env_lib.SeaEnv(env_lib.EnvConfig(task="seed", action_mode="torque")))
+  assert len(a) == len(b) == 1
+  assert a[0] is b[0]
