@@ -53,7 +53,9 @@ def test_seed_gives_equal_episodes(venv):
   assert not np.allclose(a, c)
 
 
-def test_sb3_wrappers_and_ppo_run_on_it(venv):
+def test_sb3_wrappers_and_ppo_run_on_it(venv, tmp_path, monkeypatch):
+  # SB3's logger makes a folder (`$SB3_LOGDIR`, else `/tmp/SB3-<date>`, left behind) at `learn`.
+  monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3"))
   wrapped = VecNormalize(VecMonitor(VecCheckNan(venv, raise_exception=True)))
   wrapped.seed(0)
   wrapped.reset()
@@ -67,6 +69,7 @@ def test_sb3_wrappers_and_ppo_run_on_it(venv):
   assert model.num_timesteps >= 48
   # SB3 logs TASK_SPEC's success from our infos.
   assert len(model.ep_success_buffer) > 0
+  assert (tmp_path / "sb3").is_dir()
 
 
 def test_compare_driver_runs_each_seed_and_tables_median_and_range(tmp_path, monkeypatch,
