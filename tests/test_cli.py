@@ -570,3 +570,27 @@ def test_a_later_command_in_the_process_reuses_the_setup_and_its_programs(ddpg_r
   assert session.make_setup(demo_spec).trainer is not a.trainer
   session.forget_setups()
   assert session.make_setup(spec).trainer is not first.trainer
+
+
+def test_the_classical_controller_is_shared_by_the_runs_of_an_env():
+  # The classical column of eval depends on the task and arm only: runs of other agents or
+  # settings on the same env get the same controller, so its programs are traced once.
+  from sea_jax.agents import ddpg, ppo
+  from sea_jax.app import evaluate
+  from sea_jax.envs import env as env_lib
+  spec = session.RunSpec(algo="ddpg", env=env_lib.EnvConfig(task="reach", episode_length=20),
+                         agent=ddpg.DDPGConfig(), options=dict(session.RUN_OPTIONS))
+  first = evaluate._classical(spec)
+  other_agent = dataclasses.replace(spec, algo="ppo", agent=ppo.PPOConfig())
+  # The training episodes' length and the action mode are not the classical env's.
+  other_env = dataclasses.replace(spec, env=dataclasses.replace(
+      spec.env, episode_length=7, action_mode="torque"))
+  assert evaluate._classical(other_agent) is first and evaluate._classical(other_env) is first
+  built = []
+  program = first._program("probe", 4, lambda: built.append(1) or (lambda p: p))
+  assert evaluate._classical(other_agent)._program("probe", 4, list) is program and built == [1]
+  env = first.env(None)
+  assert env.episode_length == 500 and env.config.action_mode == "position"
+  # Another task, another controller.
+  seed = dataclasses.replace(spec, env=dataclasses.replace(spec.env, task="seed"))
+  assert evaluate._classical(seed) is not first and evaluate._classical(seed).env(None) is not env

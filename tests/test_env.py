@@ -430,3 +430,30 @@ def test_every_env_of_an_arm_reuses_one_traced_physics_step():
   b = _physics_calls(env_lib.SeaEnv(env_lib.EnvConfig(task="seed", action_mode="torque")))
   assert len(a) == len(b) == 1
   assert a[0] is b[0]
+
+
+def test_an_env_traces_its_own_step_and_reset_once_for_every_program():
+  # `step` and `reset` are nested jits of the env (`env._per_env_jit`): a second program over
+  # the same env (another batch size, another policy) reuses their traced jaxprs, so the env's
+  # own Python (observation, reward, metrics) runs once per input structure, not per program.
+  e = env_lib.SeaEnv(env_lib.EnvConfig(task="reach"))
+  calls = []
+  observe = e._observe
+  e._observe = lambda *a: calls.append(1) or observe(*a)
+  for n in (4, 8):
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    jax.jit(jax.vmap(e.reset)).trace(keys)
+    jax.jit(lambda k: jax.vmap(e.step)(jax.vmap(e.reset)(k), jnp.zeros((n, 3)))).trace(keys)
+  assert len(calls) == 2, calls  # once in reset, once in step
+  # The domain-randomization wrapper sets `env.sys` while it traces: the step reads it as an
+  # argument, so a randomized env's step differs from the nominal one, and `env.sys` is intact.
+  sys = e.sys
+  heavy = sys.replace(link_mass=sys.link_mass * 3.0)
+  s = e.reset(jax.random.PRNGKey(1))
+  a = jnp.full(3, 0.5)
+  nominal = e.step(s, a)
+  e.sys = heavy
+  randomized = e.step(s, a)
+  e.sys = sys
+  assert not np.allclose(nominal.pipeline_state.qvel, randomized.pipeline_state.qvel)
+  np.testing.assert_array_equal(e.step(s, a).pipeline_state.qvel, nominal.pipeline_state.qvel)

@@ -15,7 +15,9 @@ Public API:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import json
 import os
 import pathlib
 from typing import Any, Callable, Optional
@@ -102,21 +104,22 @@ class Evaluation:
 class _Controller:
   """A controller of `sea-jax eval` / `render`: its env and policy as functions of `params`
   (the learned policy's parameters, passed to the compiled programs as arguments; None for a
-  controller with nothing learned). With a `setup`, its compiled programs are kept in the
-  setup's `programs` under `key` (a later command in the same process runs them again without
-  tracing)."""
+  controller with nothing learned). Its functions for `jax.jit` are kept in `programs` under
+  `key` (a setup's `programs`, or the classical controller's own per env config), so a later
+  command in the same process runs them again without tracing."""
 
   label: str
   env: Callable[[Any], Any]
   policy: Callable[[Any], Any]
   params: Any = None
-  setup: Optional[session.Setup] = None
+  programs: dict[Any, Callable[[Any], Any]] = dataclasses.field(default_factory=dict, repr=False)
   key: str = ""
 
   def _program(self, name: str, arg: int, build: Callable[[], Callable[[Any], Any]]):
-    if self.setup is None:
-      return build()
-    return self.setup.program((self.key, name, arg), build)
+    key = (self.key, name, arg)
+    if key not in self.programs:
+      self.programs[key] = build()
+    return self.programs[key]
 
   def evaluate(self, episodes: int):
     """TASK_SPEC's evaluation on `episodes` episodes (`evaluation.evaluate`), compiled."""
@@ -138,17 +141,30 @@ class _Controller:
 
 def _learned(loaded: LoadedPolicy, label: str) -> _Controller:
   return _Controller(label, loaded.setup.policy_env, loaded.setup.policy_fn, loaded.params,
-                     loaded.setup, "learned")
+                     loaded.setup.programs, "learned")
 
 
-def _classical(spec: session.RunSpec, setup: Optional[session.Setup] = None) -> _Controller:
+_CLASSICAL: "collections.OrderedDict[str, _Controller]" = collections.OrderedDict()
+"""The classical controllers `_classical` keeps, by env config (as many as `make_setup`'s
+setups): it depends on the task and arm only, so runs of other agents or settings on the same
+env share its env and compiled programs."""
+
+
+def _classical(spec: session.RunSpec) -> _Controller:
   """Tomei's PD with gravity compensation on the run's task."""
   from sea_jax.envs import baselines
   from sea_jax.envs import evaluation
-  env = session.classical_env(spec.env)
-  fn = evaluation.state_policy(baselines.make_classical_policy(env))
-  return _Controller("classical (PD + gravity compensation)", lambda p: env, lambda p: fn,
-                     setup=setup, key="classical")
+  config = session.classical_env_config(spec.env)
+  key = json.dumps(runs.to_jsonable(config), sort_keys=True, default=str)
+  if key not in _CLASSICAL:
+    env = session.make_env(config)
+    fn = evaluation.state_policy(baselines.make_classical_policy(env))
+    _CLASSICAL[key] = _Controller("classical (PD + gravity compensation)", lambda p: env,
+                                  lambda p: fn, key="classical")
+  _CLASSICAL.move_to_end(key)
+  while len(_CLASSICAL) > session.SETUP_CACHE_SIZE:
+    _CLASSICAL.popitem(last=False)
+  return _CLASSICAL[key]
 
 
 def _nominal(setup: session.Setup) -> Optional[_Controller]:
@@ -157,7 +173,7 @@ def _nominal(setup: session.Setup) -> Optional[_Controller]:
   if nominal is None:
     return None
   label, env, fn = nominal
-  return _Controller(label, lambda p: env, lambda p: fn, setup=setup, key="nominal")
+  return _Controller(label, lambda p: env, lambda p: fn, programs=setup.programs, key="nominal")
 
 
 def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
@@ -177,7 +193,7 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
   loaded = load_policy(run_dir, checkpoint, fallback, notify, member)
   spec = loaded.spec
   columns = {"learned": _learned(loaded, f"learned ({spec.algo})"),
-             "classical": _classical(spec, loaded.setup)}
+             "classical": _classical(spec)}
   nominal = _nominal(loaded.setup)
   if nominal is not None:  # the learner's own starting point, e.g. the DMP replayed alone
     columns["nominal"] = nominal

@@ -173,10 +173,12 @@ def make_env(config: env_lib.EnvConfig) -> env_lib.SeaEnv:
     raise ConfigError(f"--env: {e}") from None
 
 
-def classical_env(config: env_lib.EnvConfig) -> env_lib.SeaEnv:
-  """The env on which the classical controller runs: the run's task and arm at the task's full
-  length, in position mode (the classical PD is the position mode's internal controller)."""
-  return make_env(dataclasses.replace(config, episode_length=None, action_mode="position"))
+def classical_env_config(config: env_lib.EnvConfig) -> env_lib.EnvConfig:
+  """The config of the env on which the classical controller runs: the run's task and arm at
+  the task's full length, in position mode (the classical PD is the position mode's internal
+  controller)."""
+  return dataclasses.replace(config, episode_length=None, action_mode="position")
+
 
 
 @dataclasses.dataclass

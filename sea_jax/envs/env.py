@@ -336,6 +336,29 @@ def _jitted_step(module):
   return jax.jit(module.step)
 
 
+def _per_env_jit(env: "SeaEnv", method):
+  """`jit(method)` for one env, called as `fn(sys, *args)` with the env's `sys` passed in.
+
+  Called inside a trace (an agent's chunk, an evaluation, a recording), it is a nested `jit`:
+  JAX traces the env's reset or step once per input structure and shapes and reuses the jaxpr
+  (under `vmap`, its batched jaxpr) in every later trace of the same env: the programs of a run
+  (training chunk, initial state, evaluations, `eval`'s recordings) trace the env's own code
+  once, not once each. XLA inlines the call; the compiled programs compute the same values.
+  `env.sys` is an argument, not a constant captured at the first trace, because Brax's
+  `DomainRandomizationVmapWrapper` sets it to a batched value while it traces: during the
+  method's trace `env.sys` is the argument, and is restored afterwards.
+  """
+  def call(sys, *args):
+    outer = env.sys
+    env.sys = sys
+    try:
+      return method(*args)
+    finally:
+      env.sys = outer
+  call.__name__ = call.__qualname__ = f"env{method.__name__}"  # env_step, env_reset
+  return jax.jit(call)
+
+
 class _Backend:
   """The physics backend: `mjx` or `fused`, both with MJX's `put_model`/`make_data`/`step`
   (`step`: the module's, behind a process-wide `jit`)."""
@@ -396,6 +419,8 @@ class SeaEnv(Env):
     self._half_width = jnp.asarray(REACH_HALF_WIDTH, float)
     self._position_range = jnp.asarray(POSITION_RANGE, float)
     self._torque_limit = float(config.arm.torque_limit)
+    self._reset_jit = _per_env_jit(self, self._reset)
+    self._step_jit = _per_env_jit(self, self._step)
 
   # ------------------------------------------------------------------ Brax API
   @property
@@ -474,6 +499,14 @@ class SeaEnv(Env):
                        link_inertia=sys.link_inertia.at[2].multiply(m))
 
   def reset(self, rng: jax.Array) -> State:
+    return self._reset_jit(self.sys, rng)
+
+  def step(self, state: State, action: jax.Array) -> State:
+    return self._step_jit(self.sys, state, action)
+
+  def _reset(self, rng: jax.Array) -> State:
+    """`reset`'s computation (a hook: a task that samples more per episode, e.g. the insert
+    task's hole offset, overrides this), run behind the env's nested `jit` (`_per_env_jit`)."""
     q0, goal = self.sample_task(rng)
     if self.config.task == "reach-payload":
       # fold_in: the start and goal stay those of `reach` for the same key.
@@ -503,7 +536,8 @@ class SeaEnv(Env):
     return State(pipeline_state=data, obs=obs, reward=jnp.zeros(()), done=jnp.zeros(()),
                  metrics=metrics, info=info)
 
-  def step(self, state: State, action: jax.Array) -> State:
+  def _step(self, state: State, action: jax.Array) -> State:
+    """`step`'s computation, run behind the env's nested `jit` (`_per_env_jit`)."""
     cfg, idx = self.config, self.index
     goal = state.info["goal"]
     bad_action = jnp.sum(~jnp.isfinite(action)).astype(float)

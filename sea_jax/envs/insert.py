@@ -211,7 +211,7 @@ class InsertEnv(env_lib.SeaEnv):
   def sample_task(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.asarray(self.start_q, float), jnp.asarray(self.goal_q, float)
 
-  def reset(self, rng: jax.Array) -> State:
+  def _reset(self, rng: jax.Array) -> State:
     return self.reset_to(*self.sample_task(rng), offset=self.sample_offset(rng))
 
   def reset_to(self, q0: jax.Array, goal: jax.Array, offset: jax.Array | None = None) -> State:
