@@ -12,7 +12,8 @@ refuses), each with a one-line message; the CLI prints it and exits with code 2.
 
 Public API:
   `RunSpec`, `load_spec(run_dir)`, `spec_options(...)`: a run's resolved config.
-  `make_env(config)`: the one place an env is built from its config.
+  `make_env(config)`: the one place an env is built from its config;
+    `classical_env_config(config)`: that of the classical controller's env.
   `Setup`, `make_setup(spec)`: envs and trainer of a run (kept for reuse in the process;
     `forget_setups()`); `initial_state(setup)`.
   `restore_state(setup, run_dir, chunk, fallback, notify)`: a checkpoint's `TrainState`.
