@@ -15,9 +15,8 @@ Public API:
 
 from __future__ import annotations
 
-import collections
 import dataclasses
-import json
+import functools
 import os
 import pathlib
 from typing import Any, Callable, Optional
@@ -144,27 +143,22 @@ def _learned(loaded: LoadedPolicy, label: str) -> _Controller:
                      loaded.setup.programs, "learned")
 
 
-_CLASSICAL: "collections.OrderedDict[str, _Controller]" = collections.OrderedDict()
-"""The classical controllers `_classical` keeps, by env config (as many as `make_setup`'s
-setups): it depends on the task and arm only, so runs of other agents or settings on the same
-env share its env and compiled programs."""
-
-
 def _classical(spec: session.RunSpec) -> _Controller:
   """Tomei's PD with gravity compensation on the run's task."""
+  return _classical_controller(session.classical_env_config(spec.env))
+
+
+@functools.lru_cache(maxsize=session.SETUP_CACHE_SIZE)
+def _classical_controller(config) -> _Controller:
+  """The classical controller on the env of `config`, kept per config (as many as
+  `make_setup`'s setups): it depends on the task and arm only, so runs of other agents or
+  settings on the same env share its env and compiled programs."""
   from sea_jax.envs import baselines
   from sea_jax.envs import evaluation
-  config = session.classical_env_config(spec.env)
-  key = json.dumps(runs.to_jsonable(config), sort_keys=True, default=str)
-  if key not in _CLASSICAL:
-    env = session.make_env(config)
-    fn = evaluation.state_policy(baselines.make_classical_policy(env))
-    _CLASSICAL[key] = _Controller("classical (PD + gravity compensation)", lambda p: env,
-                                  lambda p: fn, key="classical")
-  _CLASSICAL.move_to_end(key)
-  while len(_CLASSICAL) > session.SETUP_CACHE_SIZE:
-    _CLASSICAL.popitem(last=False)
-  return _CLASSICAL[key]
+  env = session.make_env(config)
+  fn = evaluation.state_policy(baselines.make_classical_policy(env))
+  return _Controller("classical (PD + gravity compensation)", lambda p: env, lambda p: fn,
+                     key="classical")
 
 
 def _nominal(setup: session.Setup) -> Optional[_Controller]:

@@ -181,7 +181,6 @@ def classical_env_config(config: env_lib.EnvConfig) -> env_lib.EnvConfig:
   return dataclasses.replace(config, episode_length=None, action_mode="position")
 
 
-
 @dataclasses.dataclass
 class Setup:
   """What a command builds from a `RunSpec`.
