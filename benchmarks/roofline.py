@@ -5,8 +5,8 @@ compiled `jit(vmap(fused.step))` (flops, transcendentals and bytes accessed, div
 number of envs), and the step's jaxpr (elementwise primitives counted by kind, unbatched). The
 CPU's peak is `cores x fp32 SIMD lanes x 2 (FMA) x FMA units x clock` (from /proc/cpuinfo and
 lscpu flags; FMA units per core assumed 2 on an AVX-512 Xeon, 1 otherwise, and stated in the JSON)
-and its memory bandwidth is measured with a NumPy copy of a 1 GiB array. The roofline's bound
-for the step is then `min(peak flops, arithmetic intensity x bandwidth)`, and the measured
+and its memory bandwidth is measured with a NumPy copy of a 1 GiB array (`--copy-mib`). The
+roofline's bound for the step is then `min(peak flops, arithmetic intensity x bandwidth)`, and the measured
 throughput (best of 3 one-second windows of 10 scanned steps, as benchmarks/throughput.py) sits
 beside it.
 
@@ -143,12 +143,17 @@ def main(argv=None) -> int:
   parser.add_argument("--num-envs", type=int, nargs="+", default=[4096])
   parser.add_argument("--seconds", type=float, default=1.0)
   parser.add_argument("--out", default=str(RESULTS / "roofline.json"))
+  parser.add_argument("--copy-mib", type=int, default=1024,
+                      help="size of the NumPy copy that measures the memory bandwidth (MiB); "
+                           "far above the last-level cache either way")
   args = parser.parse_args(argv)
   if any(n < 1 for n in args.num_envs):
     parser.error(f"--num-envs: got {args.num_envs}, each must be >= 1")
+  if args.copy_mib < 1:
+    parser.error(f"--copy-mib: got {args.copy_mib}, must be >= 1")
   cfg = throughput.BenchConfig(seconds=args.seconds)
   peak = cpu_peak()
-  bandwidth = memory_bandwidth()
+  bandwidth = memory_bandwidth(args.copy_mib << 20)
   rows = []
   for n in args.num_envs:
     r = measure(n, cfg)

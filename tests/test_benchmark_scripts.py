@@ -2,29 +2,48 @@
 
 `benchmarks/throughput.py` (also through `sea-jax bench`) and `benchmarks/dmp.py`: their `--help`,
 and a smoke run that must print its table, write its JSON where `--out` says (a temporary
-directory, never `benchmarks/results/`) and report rates above zero.
+directory, never `benchmarks/results/`) and report rates above zero. The subprocesses use the
+test session's compilation cache (`workers.cache_env`); `--help` runs each script as `__main__`
+in this process (`runpy`), which has imported what the scripts import already.
 """
 
 import ast
+import contextlib
+import io
 import json
 import os
 import pathlib
 import re
+import runpy
 import subprocess
 import sys
+from unittest import mock
 
 import pytest
+
+import workers
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 
 
 def _run(*argv: str, timeout: float = 300) -> subprocess.CompletedProcess:
-  env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+  env = dict(workers.cli_env(), JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **workers.cache_env())
   res = subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=timeout)
   assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
   return res
+
+
+def _help(script: pathlib.Path) -> str:
+  """What `python SCRIPT --help` prints, the script run as `__main__` in this process; fails the
+  test unless it exits with 0."""
+  out = io.StringIO()
+  with (mock.patch.object(sys, "argv", [str(script), "--help"]), contextlib.redirect_stdout(out),
+        pytest.raises(SystemExit) as exit_):
+    runpy.run_path(str(script), run_name="__main__")
+  assert exit_.value.code in (0, None), (script.name, exit_.value.code, out.getvalue()[-2000:])
+  return out.getvalue()
 
 
 @pytest.fixture
@@ -40,7 +59,7 @@ def results_untouched():
     ("dmp.py", ("--quick", "--batches", "--out")),
 ])
 def test_help_lists_the_options(script, flags):
-  out = _run(str(BENCH / script), "--help", timeout=120).stdout
+  out = _help(BENCH / script)
   for flag in flags:
     assert flag in out, (flag, out)
 
@@ -104,7 +123,8 @@ def test_roofline_counts_the_kernels_and_bounds_the_step_by_its_traffic(tmp_path
           "  ROOT %t = (f32[4]{0}) tuple(%c)\n}\n")
   assert roofline.entry_kernels(text) == {"fusion": 2, "copy": 1}
   out = tmp_path / "roofline.json"
-  assert roofline.main(["--num-envs", "64", "--seconds", "0.05", "--out", str(out)]) == 0
+  assert roofline.main(["--num-envs", "64", "--seconds", "0.05", "--copy-mib", "64",
+                        "--out", str(out)]) == 0
   [row] = json.loads(out.read_text())["rows"]
   assert row["kernels_per_step"]["fusion"] > 10  # the step is many loops, not one
   assert row["xla_bytes_per_env_step"] > 10 * row["state_bytes_per_env"]
@@ -148,7 +168,7 @@ def test_every_gpu_step_names_a_benchmark_and_options_it_has():
   backends = next(ast.literal_eval(n.value) for n in tree.body if isinstance(n, ast.Assign)
                   and getattr(n.targets[0], "id", None) == "BACKENDS")
   for argv in steps:
-    help_text = _run(str(ROOT / argv[0]), "--help", timeout=120).stdout
+    help_text = _help(ROOT / argv[0])
     for flag in (a for a in argv[1:] if a.startswith("--")):
       assert flag in help_text, (argv[0], flag)
     if argv[0].endswith("throughput.py"):  # the backends it names exist

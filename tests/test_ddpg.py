@@ -271,12 +271,12 @@ def test_learns_sea_reach_in_position_mode():
   backend = "fused" if "fused" in env_lib.BACKENDS else "mjx"  # same physics, faster on CPU
   env = env_lib.SeaEnv(env_lib.EnvConfig(task="reach", action_mode="position",
                                          episode_length=100, backend=backend))
-  config = ddpg.DDPGConfig(num_timesteps=480_000, num_envs=16, action_repeat=5,
-                           steps_per_chunk=500, warmup_steps=640, replay_size=480_000,
+  config = ddpg.DDPGConfig(num_timesteps=480_000, num_envs=32, action_repeat=5,
+                           steps_per_chunk=250, warmup_steps=1280, replay_size=480_000,
                            batch_size=128, grad_updates_per_step=4, discounting=0.95, tau=0.01,
                            noise_std=0.2, actor_hidden_sizes=(64, 64),
-                           critic_hidden_sizes=(64, 64), actor_learning_rate=1e-3,
-                           critic_learning_rate=1e-3, eval_episodes=64)
+                           critic_hidden_sizes=(64, 64), actor_learning_rate=2e-3,
+                           critic_learning_rate=2e-3, eval_episodes=64)
   trainer = ddpg.make_trainer(config, env, eval_env=env)  # TASK_SPEC's test on 1 s episodes
   evaluate = jax.jit(trainer.evaluate)
   rng = jax.random.PRNGKey(config.eval_seed)
@@ -289,10 +289,13 @@ def test_learns_sea_reach_in_position_mode():
   #   copying the goal as the action (a = obs[18:21] = g / half_width, i.e. q_ref = 1.25 g):
   #                                                          -71.2; 0.59 rad
   #   the exact reference (a = g / (1.25 half_width)):       -56.3; 0.25 rad
-  # This run, measured with seeds 0 / 1 / 2 after 12 chunks (480k env steps): -60.7 / -66.5 /
-  # -68.1 and 0.24 / 0.31 / 0.37 rad (after 3 chunks seeds 1 and 2 were still at 1.09 and
-  # 0.93 rad). The thresholds beat copying the goal on both: a learner that only learned to copy
-  # its input, or learned nothing, fails.
+  # This run, measured with seeds 0 / 1 / 2 after 12 chunks (480k env steps, 3000 steps of 32
+  # envs, 12k gradient steps): -59.3 / -55.5 / -57.4 and 0.26 / 0.16 / 0.21 rad. (Session 15:
+  # 32 envs at learning rates 2e-3 instead of 16 envs at 1e-3 halve the gradient steps and the
+  # run's time, 20 s -> 7-8 s, and learn as well or better: 16 envs at 1e-3 ended at -60.7 /
+  # -66.5 / -68.1, 0.24 / 0.31 / 0.37 rad; 32 envs at 1e-3 -55.9 / -60.1 / -69.9; 64 envs,
+  # with 4 or 8 gradient steps per step, -69.6 to -80.1.) The thresholds beat copying the goal
+  # on both: a learner that only learned to copy its input, or learned nothing, fails.
   assert untrained["eval/episode_reward"] < -110.0
   assert trained["eval/episode_reward"] > -70.0, trained
   assert trained["eval/episode_final_error"] < 0.45, trained

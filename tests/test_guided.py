@@ -73,8 +73,8 @@ def test_c_step_improves_the_true_cost_and_keeps_its_trust_region():
       xs.append(true(xs[-1], ut, t))
     return float(ilqr.trajectory_cost(cost, jnp.stack(xs), jnp.stack(u)))
 
-  step = jax.jit(lambda x, u, e, kl: guided.c_step(
-      x, u, old, e, ref, dataclasses.replace(config, kl_step=kl)), static_argnums=3)
+  # One compiled C-step for the three trust regions (the size is a traced argument).
+  step = jax.jit(lambda x, u, e, kl: guided.c_step(x, u, old, e, ref, config, kl_step=kl))
   loose = step(x, u, jnp.ones(()), 1e6)
   # A loose trust region: the smallest eta is taken, and the controller is iLQR's on the fitted
   # model, which (noise-free linear dynamics) is iLQR's on the true model with the same penalty.
@@ -123,16 +123,16 @@ def test_c_step_around_the_actor_keeps_its_trust_region_to_the_actor():
   old = _controller(T, 0.0)
   anchor = _controller(T, [0.3, -0.3, 0.2])
   x, u = _linear_rollouts(A, B, c, old, jnp.zeros(N), 32, 0.05, jax.random.PRNGKey(0))
-  step = jax.jit(lambda kl, anchor: guided.c_step(
-      x, u, old, jnp.ones(()), ref, dataclasses.replace(config, kl_step=kl), anchor),
-      static_argnums=0)
+  step = jax.jit(lambda kl, anchor: guided.c_step(x, u, old, jnp.ones(()), ref, config, anchor,
+                                                  kl_step=kl))
   tight = step(0.5, anchor)
   assert float(tight.kl) <= 0.5 + 1e-6
   assert float(tight.kl) == pytest.approx(float(guided.kl_along(tight.controller, anchor,
                                                                 config.noise)), rel=1e-5)
   # Near the anchor, far from the controller that ran.
   assert float(guided.kl_along(tight.controller, old, config.noise)) > 10 * float(tight.kl)
-  # No anchor given: the old controller is the anchor, as with trust_region='controller'.
+  # No anchor given: the old controller is the anchor, as with trust_region='controller'; and a
+  # traced `kl_step` is the config's of the same value.
   same = step(0.5, old)
   plain = jax.jit(lambda: guided.c_step(x, u, old, jnp.ones(()), ref,
                                         dataclasses.replace(config, kl_step=0.5)))()

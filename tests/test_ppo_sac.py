@@ -227,8 +227,10 @@ def test_ppo_learns_reach_and_evaluates_on_full_episodes():
   print("untrained", untrained["eval/episode_reward"], untrained["eval/final_error_median"],
         "trained", metrics["eval/episode_reward"], metrics["eval/final_error_median"])
   # Untrained, the references sit near the middle of the box: about -690 over 500 steps, a
-  # median final error of about 2 rad. 800k env steps take the error below 0.5 rad (about
-  # 0.2 at the time of writing) and the return up by hundreds.
+  # median final error of about 2 rad. These 1.6 M env steps (5 chunks) take the error below
+  # 0.5 rad and the return up by hundreds: 0.32 / 0.25 / 0.27 rad and -130 / -160 / -99 with
+  # seeds 0 / 1 / 2 (session 15); 4 chunks are not enough (0.55 / 0.37 / 0.51 rad), 3 still
+  # less (0.68-1.18 rad).
   assert untrained["eval/episode_reward"] < -550.0
   assert untrained["eval/final_error_median"] > 1.0
   assert metrics["eval/episode_reward"] > untrained["eval/episode_reward"] + 300.0

@@ -14,20 +14,26 @@ import subprocess
 import sys
 
 
-def worker_env(out: os.PathLike | str, devices: int) -> dict[str, str]:
-  """The environment of a worker: CPU only, `devices` local devices, `OUT` the file it writes,
-  and the test session's persistent compilation cache (`conftest.py`), so that a worker's
-  programs compile once across runs of the suite like the tests' own."""
+def cache_env() -> dict[str, str]:
+  """The variables that point a fresh Python process at the test session's persistent
+  compilation cache (`conftest.py`), so that its programs compile once across runs of the suite
+  like the tests' own; empty when the session has none."""
   import jax
 
-  env = dict(os.environ, OUT=str(out), JAX_PLATFORMS="cpu")
-  env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
   cache = jax.config.jax_compilation_cache_dir
-  if cache:
-    env.update(JAX_COMPILATION_CACHE_DIR=cache,
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(
-                   jax.config.jax_persistent_cache_min_compile_time_secs),
-               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+  if not cache:
+    return {}
+  return {"JAX_COMPILATION_CACHE_DIR": cache,
+          "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": str(
+              jax.config.jax_persistent_cache_min_compile_time_secs),
+          "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+
+
+def worker_env(out: os.PathLike | str, devices: int) -> dict[str, str]:
+  """The environment of a worker: CPU only, `devices` local devices, `OUT` the file it writes,
+  and the test session's persistent compilation cache (`cache_env`)."""
+  env = dict(os.environ, OUT=str(out), JAX_PLATFORMS="cpu", **cache_env())
+  env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
   return env
 
 

@@ -298,7 +298,8 @@ class CStep(NamedTuple):
 
 def c_step(x: jax.Array, u: jax.Array, old: ilqr.LinearController, eta: jax.Array,
            ref: Reference, config: GuidedConfig,
-           anchor: Optional[ilqr.LinearController] = None) -> CStep:
+           anchor: Optional[ilqr.LinearController] = None,
+           kl_step: Optional[jax.Array] = None) -> CStep:
   """One condition's new controller from its rollouts (see the module docstring).
 
   Args:
@@ -310,8 +311,11 @@ def c_step(x: jax.Array, u: jax.Array, old: ilqr.LinearController, eta: jax.Arra
     config: settings.
     anchor: what the trust region is around: `old` if None (`trust_region='controller'`), the
       linearized actor (`linearize_actor`) with `trust_region='actor'`.
+    kl_step: `[]` the trust region's size, `config.kl_step` if None; a traced value lets one
+      compiled C-step serve every size (a schedule that adapts it, as MDGPS does).
   """
   anchor = old if anchor is None else anchor
+  kl_step = config.kl_step if kl_step is None else kl_step
   model = linear_models.fit_linear_dynamics(x, u, config.prior_strength)
   pred = linear_models.predict(model, x, u)
   model_error = jnp.sqrt(jnp.mean((pred[..., :3] - x[:, 1:, :3])**2))
@@ -329,7 +333,7 @@ def c_step(x: jax.Array, u: jax.Array, old: ilqr.LinearController, eta: jax.Arra
     return c, kl_along(c, anchor, config.noise), ilqr.trajectory_cost(cost, result.x, result.u)
 
   controllers, kls, costs = jax.vmap(solve)(etas)
-  ok = kls <= config.kl_step
+  ok = kls <= kl_step
   i = jnp.where(jnp.any(ok), jnp.argmax(ok), etas.shape[0] - 1)
   pick = lambda a: a[i]
   return CStep(controller=jax.tree.map(pick, controllers), eta=etas[i], kl=kls[i],
