@@ -4,6 +4,7 @@ import os
 import tempfile
 
 import jax
+import pytest
 
 # Many tests build the same env steps and trainers: XLA's persistent compilation cache lets later
 # tests, and later runs of the suite, load the compiled executables instead of compiling them
@@ -21,3 +22,46 @@ os.makedirs(_CACHE, exist_ok=True)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+# This machine's speed drifts by up to 1.5x within an hour (session 15: the same commit's warm
+# suite took 290 s and, 40 minutes later, 447 s), so a suite time means little on its own. The
+# main process times a fixed CPU-bound workload before the workers start and after they finish,
+# and prints both with the summary: compare suite times only at similar probes.
+def _speed_probe_ms(repeats: int = 3) -> float:
+  """Best of `repeats` timings (ms) of a fixed pure-Python loop and small NumPy ops (tracing and
+  lowering, most of a warm run, are Python-bound)."""
+  import time
+
+  import numpy as np
+
+  best = float("inf")
+  for _ in range(repeats):
+    a = np.full((64, 64), 0.5, np.float32)
+    t0 = time.perf_counter()
+    total = 0
+    for i in range(800_000):
+      total += i * i % 7
+    for _ in range(800):
+      a = np.tanh(a @ a * 0.01)
+    best = min(best, time.perf_counter() - t0)
+  return 1e3 * best
+
+
+def _main_process(config) -> bool:
+  return not hasattr(config, "workerinput")  # pytest-xdist's workers have it
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist starts its workers
+def pytest_sessionstart(session):
+  if _main_process(session.config):
+    session.config._sea_jax_probe = _speed_probe_ms()
+
+
+@pytest.hookimpl(trylast=True)  # after the durations: beside the suite's time
+def pytest_terminal_summary(terminalreporter, config):
+  start = getattr(config, "_sea_jax_probe", None)
+  if start is not None and _main_process(config):
+    terminalreporter.write_line(
+        f"machine speed probe: {start:.0f} ms before the tests, {_speed_probe_ms():.0f} ms after "
+        f"(a fixed Python + NumPy workload, best of 3; compare suite times at similar probes)")
