@@ -75,14 +75,35 @@ def run_local(code: str, out: os.PathLike | str, devices: int, timeout: float) -
 # alike, identify the topology as well; the executable process 1 loads is the one process 0
 # compiled for the same program and device assignment (what `jax_share_binary_between_hosts`
 # sends between processes).
+#
+# And a program that runs on this process's devices only (e.g. an evaluation of host parameters
+# on process 1's device) is one no other process compiles, but JAX writes cache entries from
+# process 0 only, so process 1 compiled its own such programs on every run (PPO's two-process
+# test: its evaluation, 3.1 s of compile, and a dozen small ones): a process writes the entries
+# of the programs whose devices are all its own, which no other process can write.
 SAME_CACHE_KEYS_IN_EVERY_PROCESS = """
-from jax._src import cache_key as _cache_key
+from jax._src import cache_key as _cache_key, compiler as _compiler, distributed as _distributed
 assert callable(getattr(_cache_key, "_hash_accelerator_config", None)), "jax changed its cache key"
 def _hash_devices_alike(hash_obj, devices):
   for d in devices.flat:
     hash_obj.update(f"{d.platform}:{d.device_kind}:{d.id}:{d.process_index};".encode())
 _cache_key._hash_accelerator_config = _hash_devices_alike
-del _cache_key, _hash_devices_alike
+_compile_and_write = _compiler._compile_and_write_cache
+assert _compile_and_write.__code__.co_varnames[:3] == (
+    "backend", "computation", "executable_devices"), "jax changed _compile_and_write_cache"
+def _write_own_programs_too(backend, computation, executable_devices, *args, **kwargs):
+  state = _distributed.global_state
+  own = state.process_id != 0 and all(
+      d.process_index == state.process_id for d in executable_devices)
+  if not own:
+    return _compile_and_write(backend, computation, executable_devices, *args, **kwargs)
+  process_id, state.process_id = state.process_id, 0  # _cache_write's test of the writer
+  try:
+    return _compile_and_write(backend, computation, executable_devices, *args, **kwargs)
+  finally:
+    state.process_id = process_id
+_compiler._compile_and_write_cache = _write_own_programs_too
+del _cache_key, _hash_devices_alike, _write_own_programs_too
 """
 
 
