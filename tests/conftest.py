@@ -27,24 +27,28 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # This machine's speed drifts by up to 1.5x within an hour (session 15: the same commit's warm
 # suite took 290 s and, 40 minutes later, 447 s), so a suite time means little on its own. The
 # main process times a fixed CPU-bound workload before the workers start and after they finish,
-# and prints both with the summary: compare suite times only at similar probes.
+# and prints both with the summary: compare suite times only at similar probes. It is a rough
+# guide: five fresh processes in a row timed it at 188-304 ms (this machine is noisy at the
+# second's scale too); a slow hour shows as a probe that stays high.
 def _speed_probe_ms(repeats: int = 3) -> float:
   """Best of `repeats` timings (ms) of a fixed pure-Python loop and small NumPy ops (tracing and
-  lowering, most of a warm run, are Python-bound)."""
+  lowering, most of a warm run, are Python-bound), after one untimed run (an idle CPU's clock
+  first ramps up)."""
   import time
 
   import numpy as np
 
   best = float("inf")
-  for _ in range(repeats):
+  for run in range(repeats + 1):
     a = np.full((64, 64), 0.5, np.float32)
     t0 = time.perf_counter()
     total = 0
-    for i in range(800_000):
+    for i in range(2_400_000):
       total += i * i % 7
-    for _ in range(800):
+    for _ in range(2400):
       a = np.tanh(a @ a * 0.01)
-    best = min(best, time.perf_counter() - t0)
+    if run:
+      best = min(best, time.perf_counter() - t0)
   return 1e3 * best
 
 
