@@ -6,9 +6,9 @@ number of envs), and the step's jaxpr (elementwise primitives counted by kind, u
 CPU's peak is `cores x fp32 SIMD lanes x 2 (FMA) x FMA units x clock` (from /proc/cpuinfo and
 lscpu flags; FMA units per core assumed 2 on an AVX-512 Xeon, 1 otherwise, and stated in the JSON)
 and its memory bandwidth is measured with a NumPy copy of a 1 GiB array (`--copy-mib`). The
-roofline's bound for the step is then `min(peak flops, arithmetic intensity x bandwidth)`, and the measured
-throughput (best of 3 one-second windows of 10 scanned steps, as benchmarks/throughput.py) sits
-beside it.
+roofline's bound for the step is then `min(peak flops, arithmetic intensity x bandwidth)`, and
+the measured throughput (best of 3 one-second windows of 10 scanned steps, as
+benchmarks/throughput.py) sits beside it.
 
     python benchmarks/roofline.py                     # 4096 envs; table and benchmarks/results/roofline.json
     python benchmarks/roofline.py --num-envs 1024 16384 --out /tmp/roofline.json

@@ -115,10 +115,7 @@ class _Controller:
   key: str = ""
 
   def _program(self, name: str, arg: int, build: Callable[[], Callable[[Any], Any]]):
-    key = (self.key, name, arg)
-    if key not in self.programs:
-      self.programs[key] = build()
-    return self.programs[key]
+    return session.kept_program(self.programs, (self.key, name, arg), build)
 
   def evaluate(self, episodes: int):
     """TASK_SPEC's evaluation on `episodes` episodes (`evaluation.evaluate`), compiled."""

@@ -15,7 +15,8 @@ Public API:
   `make_env(config)`: the one place an env is built from its config;
     `classical_env_config(config)`: that of the classical controller's env.
   `Setup`, `make_setup(spec)`: envs and trainer of a run (kept for reuse in the process;
-    `forget_setups()`); `initial_state(setup)`.
+    `forget_setups()`); `initial_state(setup)`; `kept_program(programs, key, build)`: a
+    function for `jax.jit` built once per key (a setup's, `eval`'s controllers').
   `restore_state(setup, run_dir, chunk, fallback, notify)`: a checkpoint's `TrainState`.
   `eval_schedule(spec)`: episodes and seed of the evaluations during training.
   `TrainSession(...).run() -> exit code`.
@@ -181,6 +182,16 @@ def classical_env_config(config: env_lib.EnvConfig) -> env_lib.EnvConfig:
   return dataclasses.replace(config, episode_length=None, action_mode="position")
 
 
+def kept_program(programs: dict, key: Any,
+                 build: Callable[[], Callable[..., Any]]) -> Callable[..., Any]:
+  """`programs[key]`, built by `build()` the first time: handing JAX the same function object
+  again lets its in-process caches skip the tracing, lowering and compiling of a program it has
+  run (all of a program's inputs are its arguments)."""
+  if key not in programs:
+    programs[key] = build()
+  return programs[key]
+
+
 @dataclasses.dataclass
 class Setup:
   """What a command builds from a `RunSpec`.
@@ -205,12 +216,8 @@ class Setup:
                                                               compare=False)
 
   def program(self, key: Any, build: Callable[[], Callable[..., Any]]) -> Callable[..., Any]:
-    """`build()`'s function, built once per `key` for these envs and trainer: handing JAX the
-    same function object again lets its in-process caches skip the tracing, lowering and
-    compiling of a program it has run (all of a program's inputs are its arguments)."""
-    if key not in self.programs:
-      self.programs[key] = build()
-    return self.programs[key]
+    """`build()`'s function, built once per `key` for these envs and trainer (`kept_program`)."""
+    return kept_program(self.programs, key, build)
 
   def evaluate_fn(self, episodes: int, seed: int) -> Callable[[Any], Any]:
     """TASK_SPEC's evaluation of the policy parameters during training
