@@ -212,18 +212,15 @@ LEARN_PPO = dict(num_timesteps=1_638_400, eval_every=0, eval_episodes=64)
 """PPOConfig's defaults with a small budget: 20 iterations of 512 envs x 8 decisions x 20 steps."""
 
 
-def _untrained(trainer):
-  state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-  return jax.device_get(jax.jit(trainer.evaluate_params)(trainer.policy_params(state)))
-
-
 def test_ppo_learns_reach_and_evaluates_on_full_episodes():
   env = cheap_env()
-  config = ppo.PPOConfig(**LEARN_PPO)
-  untrained = _untrained(ppo.make_trainer(config, env))
+  # One evaluation at step 0 (the untrained policy's) and one after the last chunk.
+  config = ppo.PPOConfig(**{**LEARN_PPO, "eval_every": 5})
   progress = []
   make_policy, params, metrics = ppo.train(config, env,
                                            progress_fn=lambda s, m: progress.append((s, m)))
+  assert progress[0][0] == 0
+  untrained = progress.pop(0)[1]
   print("untrained", untrained["eval/episode_reward"], untrained["eval/final_error_median"],
         "trained", metrics["eval/episode_reward"], metrics["eval/final_error_median"])
   # Untrained, the references sit near the middle of the box: about -690 over 500 steps, a

@@ -396,7 +396,9 @@ def _forward_pass(dynamics, cost, x0, x_bar, u_bar, k, K, alpha, lower, upper):
     return x1, (x1, u)
 
   T = u_bar.shape[0]
-  _, (xs, us) = jax.lax.scan(body, x0, (x_bar[:-1], u_bar, k, K, jnp.arange(T)))
+  # Batched with `alpha` (the line search's vmap) from the start: one batching of the body.
+  _, (xs, us) = jax.lax.scan(body, batching.batched_like(x0, alpha),
+                             (x_bar[:-1], u_bar, k, K, jnp.arange(T)))
   x = jnp.concatenate([x0[None], xs])
   return x, us, trajectory_cost(cost, x, us)
 
