@@ -338,14 +338,16 @@ def test_the_demonstration_learner_wraps_insert_in_its_own_demonstrations_dmp(en
 def test_step_records_contact_forces_and_is_stable(env):
   """One jitted step from the sphere pressed into the hole's floor: finite, the peak recorded
   from MuJoCo's contact forces, no recompilation on a second call."""
-  state = _state_at(env, [1.3, 0.0, 0.457])  # 3 mm into the floor plate
+  # 3 mm into the floor plate; on the device, as a step's output is (an eager array is not
+  # committed to a device, and a jit called with one compiles a program of its own).
+  state = jax.device_put(_state_at(env, [1.3, 0.0, 0.457]), jax.devices()[0])
   step = jax.jit(env.step)
   action = env.goal_q / jnp.asarray(env_lib.POSITION_RANGE)
   s1 = step(state, action)
+  assert step._cache_size() == 1
   s2 = step(s1, action)
-  compiled = step._cache_size()
   step(s2, action)
-  assert step._cache_size() == compiled  # a step's output feeds the next without a new trace
+  assert step._cache_size() == 1  # a step's output feeds the next without a new program
   for s in (s1, s2):
     assert np.all(np.isfinite(s.obs)) and s.obs.shape == (25,)
     assert np.isfinite(float(s.reward))
