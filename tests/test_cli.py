@@ -450,6 +450,23 @@ def test_new_run_never_reuses_a_directory(ddpg_run, runs_dir, capsys):
   assert _digest(ddpg_run) == before
 
 
+def test_the_console_script_tunes_the_garbage_collector(monkeypatch, capsys):
+  import gc
+  calls = []
+  monkeypatch.setattr(cli, "tune_gc", lambda: calls.append(True))
+  monkeypatch.setattr(sys, "argv", ["sea-jax", "--help"])
+  assert cli.main() == 0 and calls == [True]  # the process: argv=None
+  assert cli.main(["--help"]) == 0 and calls == [True]  # in-process: the caller's process
+  monkeypatch.undo()
+  before = gc.get_threshold()
+  try:
+    gc.set_threshold(700, 10, 10)
+    cli.tune_gc()
+    assert gc.get_threshold() == cli.GC_THRESHOLDS
+  finally:
+    gc.set_threshold(*before)
+
+
 def test_subprocess_errors_and_missing_gl_backend(ddpg_run):
   """The real process: exit code 2 and one line, no traceback; and without any OpenGL backend
   (`MUJOCO_GL=osmesa` where OSMesa is absent) `render` says what to install."""

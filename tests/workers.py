@@ -50,11 +50,20 @@ def cli_env() -> dict[str, str]:
   return env
 
 
+def worker_code(code: str) -> str:
+  """`code` after setting the garbage collector's thresholds as `sea-jax` does (`cli.tune_gc`),
+  as this session's processes have them."""
+  from sea_jax.app import cli
+
+  return f"import gc; gc.set_threshold{tuple(cli.GC_THRESHOLDS)}\n{code}"
+
+
 def run_local(code: str, out: os.PathLike | str, devices: int, timeout: float) -> None:
   """Runs `code` in one process with `devices` local devices; fails the test if it fails."""
   def run():
-    return subprocess.run([sys.executable, "-c", code], env=worker_env(out, devices),
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([sys.executable, "-c", worker_code(code)],
+                          env=worker_env(out, devices), capture_output=True, text=True,
+                          timeout=timeout)
 
   res = run()
   if res.returncode != 0 and "Traceback" not in res.stderr:
@@ -116,7 +125,7 @@ def run_two_processes(code: str, out_dir: pathlib.Path, timeout: float) -> list[
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
   outs = [out_dir / f"p{i}.npy" for i in range(2)]
-  procs = [subprocess.Popen([sys.executable, "-c", code, str(i), str(port)],
+  procs = [subprocess.Popen([sys.executable, "-c", worker_code(code), str(i), str(port)],
                             env=worker_env(outs[i], 1), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
            for i in range(2)]
