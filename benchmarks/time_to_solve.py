@@ -231,6 +231,8 @@ def worker(args: argparse.Namespace) -> None:
   """Trains one agent on one task until it solves or the cap is reached (see the module doc)."""
   start = args.start if args.start else _T_IMPORT
   curve = Curve(pathlib.Path(args.curve), start, agent=args.agent, task=args.task, cap_s=args.cap)
+  from sea_jax.app import cli
+  cli.tune_gc()  # as `sea-jax train` runs
   import jax
   jax.config.update("jax_compilation_cache_dir", None)  # real compile times
   from sea_jax.agents import loop, parallel
