@@ -259,13 +259,14 @@ def tune_gc() -> None:
   alive so far (the imported modules) out of its scans.
 
   Tracing and lowering JAX programs (most of a warm start, and of a short run's compile) allocate
-  millions of short-lived Python objects; at CPython's default the collector ran about 5,000
-  times in a minute and a half of tests and took 11% of it (7.8 s of its 9.4 s in full
-  collections that scan every live object, the cached jaxprs included). With a young generation of
-  10,000 objects it runs 20x less often: tracing and lowering a PPO `reach` chunk and its
-  evaluation took 3.7-3.9 s instead of 4.4 s, with the same peak memory. `sea-jax` (the console
-  script) calls this at its start; the test suite too (`tests/conftest.py`); a script of one's
-  own may call it as well (it changes only how often garbage is collected, never what is).
+  millions of short-lived Python objects; at CPython's default the collector ran about 5,000 times
+  in a minute and a half of tests and took 11% of it (7.8 s of its 9.4 s in full collections that
+  scan every live object, the cached jaxprs included). With a young generation of 10,000 objects it
+  runs 20x less often: tracing and lowering a PPO `reach` chunk and its evaluation took 3.7-3.9 s
+  instead of 4.4 s, with the same peak memory, and a whole run of the test suite spent 17 s
+  collecting instead of 57 s. `sea-jax` (the console script) calls this at its start; the test suite
+  too (`tests/conftest.py`); a script of one's own may call it as well (it changes only how often
+  garbage is collected, never what is).
   """
   import gc
 
