@@ -37,6 +37,21 @@ def pytest_collection_finish(session):
   _cli.tune_gc()
 
 
+# The longest test files first (longest-processing-time-first scheduling): pytest-xdist hands out
+# whole files (`--dist loadfile`) in collection order, so a long file handed out last keeps one
+# worker busy while the other waits. The files' test time in session 16, warm: test_cli 61 s,
+# test_ppo_sac 53, test_guided 39, test_distributed 39, test_ddpg 37, test_population 29,
+# test_faults 27, test_ilqr 25; every other file under 24 s. A stable sort: the other files, and
+# the tests within each file, keep their order.
+_LONGEST_FIRST = ("test_cli.py", "test_ppo_sac.py", "test_guided.py", "test_distributed.py",
+                  "test_ddpg.py", "test_population.py", "test_faults.py", "test_ilqr.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+  rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+  items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 # This machine's speed drifts by up to 1.5x within an hour (session 15: the same commit's warm
 # suite took 290 s and, 40 minutes later, 447 s), so a suite time means little on its own. The
 # main process times a fixed CPU-bound workload before the workers start and after they finish,
