@@ -25,7 +25,7 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 # Python's garbage collector as `sea-jax` sets it (`cli.tune_gc`: a young generation of 10,000
 # objects instead of 700): at the default it took 11% of the PPO/SAC and guided-exploration test
-# files' time, most of it in full collections over every cached jaxpr; with it, 2%. The worker
+# files' time, most of it in full collections over every cached jaxpr; with it, 3%. The worker
 # processes of the multi-device tests set it too (`workers.py`). Applied again after collection
 # (`pytest_collection_finish`), so the imported test modules are frozen out of the scans too.
 from sea_jax.app import cli as _cli  # noqa: E402
