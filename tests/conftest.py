@@ -43,13 +43,13 @@ def pytest_collection_finish(session):
 # test_ppo_sac 53, test_guided 39, test_distributed 39, test_ddpg 37, test_population 29,
 # test_faults 27, test_ilqr 25; every other file under 24 s. A stable sort: the other files, and
 # the tests within each file, keep their order.
-_LONGEST_FIRST = ("test_cli.py", "test_ppo_sac.py", "test_guided.py", "test_distributed.py",
-                  "test_ddpg.py", "test_population.py", "test_faults.py", "test_ilqr.py")
+_LONGEST_FIRST = {name: rank for rank, name in enumerate((
+    "test_cli.py", "test_ppo_sac.py", "test_guided.py", "test_distributed.py", "test_ddpg.py",
+    "test_population.py", "test_faults.py", "test_ilqr.py"))}
 
 
 def pytest_collection_modifyitems(session, config, items):
-  rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
-  items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+  items.sort(key=lambda item: _LONGEST_FIRST.get(item.path.name, len(_LONGEST_FIRST)))
 
 
 # This machine's speed drifts by up to 1.5x within an hour (session 15: the same commit's warm

@@ -51,11 +51,9 @@ def cli_env() -> dict[str, str]:
 
 
 def worker_code(code: str) -> str:
-  """`code` after setting the garbage collector's thresholds as `sea-jax` does (`cli.tune_gc`),
-  as this session's processes have them."""
-  from sea_jax.app import cli
-
-  return f"import gc; gc.set_threshold{tuple(cli.GC_THRESHOLDS)}\n{code}"
+  """`code` after tuning the garbage collector as `sea-jax` and this session's processes do
+  (`cli.tune_gc`)."""
+  return f"from sea_jax.app import cli as _cli; _cli.tune_gc(); del _cli\n{code}"
 
 
 def run_local(code: str, out: os.PathLike | str, devices: int, timeout: float) -> None:
