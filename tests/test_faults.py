@@ -452,6 +452,26 @@ async def _own_coroutine():
   pass
 
 
+def test_the_abandoned_reads_filter_is_in_place_before_orbax_reads(run_dir, monkeypatch, capsys):
+  # A read orbax abandons can be reported from TensorStore's threads before orbax's error
+  # reaches `restore` (CI once printed two bare "Event loop is closed" tracebacks there): the
+  # filter is installed before orbax starts reading, not when its error arrives.
+  import threading
+  import orbax.checkpoint as ocp
+  monkeypatch.setattr(sys, "unraisablehook", sys.__unraisablehook__)
+  monkeypatch.setattr(threading, "excepthook", threading.__excepthook__)
+  seen, real = [], ocp.CheckpointManager.restore
+
+  def restore(self, *args, **kwargs):
+    seen.append(getattr(sys.unraisablehook, "_sea_jax_abandoned_reads", False))
+    return real(self, *args, **kwargs)
+
+  monkeypatch.setattr(ocp.CheckpointManager, "restore", restore)
+  code, _, err = _run([c.format(run=run_dir) for c in COMMANDS["eval"]], capsys)
+  assert code == 0, err
+  assert seen == [True]
+
+
 def test_the_process_prints_one_line_for_a_damaged_checkpoint(run_dir):
   # The whole process, exit path included: no asyncio or absl lines after the error.
   _damage(run_dir, "truncate")

@@ -667,11 +667,13 @@ class Checkpoints:
     names = _leaf_names(target)
     wanted = {n: leaf for n, leaf in zip(names, leaves) if np.size(leaf) > 0}
     self._check_saved(chunk, wanted, path)
+    # Before the restore, not after its failure: an abandoned read can complete (and be
+    # reported) between orbax closing its event loop and the exception reaching this frame.
+    _silence_abandoned_reads()
     try:
       restored = self._manager.restore(chunk, args=ocp.args.Composite(
           state=ocp.args.StandardRestore(wanted), meta=ocp.args.JsonRestore()))
     except Exception as e:  # orbax raises many types (ValueError, KeyError, OSError, ...)
-      _silence_abandoned_reads()
       raise DamagedCheckpoint(chunk, f"orbax cannot read it ({_short_reason(e)})") from None
     items, meta = restored["state"], restored["meta"]
     if not isinstance(meta, dict):
@@ -789,8 +791,8 @@ def _short_reason(e: BaseException) -> str:
 
 
 def _silence_abandoned_reads() -> None:
-  """Drops, for the rest of the process, the reports of the reads orbax abandoned when one array
-  of a checkpoint failed to read (and only those); idempotent.
+  """Drops, for the rest of the process, the reports of the reads orbax abandons when one array
+  of a checkpoint fails to read (and only those); idempotent. Installed before every restore.
 
   orbax reads a checkpoint's arrays concurrently (`asyncio.gather` of one coroutine per array in
   a fresh event loop that it closes when the gather fails). The other reads stay suspended,
@@ -798,8 +800,10 @@ def _silence_abandoned_reads() -> None:
   closed loop (asyncio's "Event loop is closed"); when the coroutine is finally closed, at a time
   set by the garbage collector and often at the interpreter's exit, orbax's `except
   BaseException` turns the `GeneratorExit` into "Encountered error while reading array index
-  ..." (a TensorStore repr with absolute paths). Both arrive at `sys.unraisablehook`, whose
-  default prints a traceback after the command's one line, at any later moment.
+  ..." (a TensorStore repr with absolute paths). Both arrive at `sys.unraisablehook` (from
+  TensorStore's threads with no object, so its default prints a bare traceback) at any moment,
+  before or after the command's one line: CI once saw two of them while `restore` was still
+  turning orbax's error into `DamagedCheckpoint`, when this hook was installed only there.
   """
   import sys
   import threading
