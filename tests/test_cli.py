@@ -378,6 +378,28 @@ def test_bad_arguments(argv, expected, capsys):
   assert expected in _assert_one_line_error(code, err, argv[0])
 
 
+def test_early_mistakes_are_reported_without_the_heavy_imports(tmp_path):
+  # An unknown command, a bad eval/render option or a missing or foreign run directory needs no
+  # JAX, MuJoCo or Brax: its line comes in a fraction of a second, not after ~2 s of imports.
+  not_a_run = tmp_path / "notes"
+  not_a_run.mkdir()
+  cases = [["frobnicate"], ["eval"], ["eval", str(tmp_path / "missing")],
+           ["render", str(not_a_run)], ["render", "x", "--format", "avi"],
+           ["eval", "x", "--episodes", "many"]]
+  code = ("import sys; from sea_jax.app import cli\n"
+          f"for argv in {cases!r}:\n"
+          "  assert cli.main(argv) == 2, argv\n"
+          "  heavy = [m for m in ('jax', 'mujoco', 'brax', 'orbax') if m in sys.modules]\n"
+          "  assert not heavy, (argv, heavy)\n"
+          "print('light')")
+  proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                        env=workers.cli_env(), timeout=120)
+  assert proc.returncode == 0 and proc.stdout.strip() == "light", proc.stderr[-2000:]
+  errors = proc.stderr.strip().splitlines()
+  assert len(errors) == len(cases) and all(e.startswith("sea-jax ") for e in errors), errors
+  assert "does not exist" in errors[2] and "not a sea-jax run directory" in errors[3]
+
+
 def _copy(run_dir, tmp_path, name="copy"):
   dst = tmp_path / name
   shutil.copytree(run_dir, dst)

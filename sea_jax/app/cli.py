@@ -298,7 +298,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if command not in COMMANDS:
       raise CliError(f"unknown command {command!r} (choose from {', '.join(COMMANDS)}; see "
                      f"{PROG} --help)")
-    _quiet()
     code = COMMANDS[command](rest, context)
   except _HelpShown:
     code = EXIT_OK
@@ -331,10 +330,17 @@ class _Context:
   """`--debug`: tracebacks too (also those of a failing benchmark script)."""
 
 
+# The errors of modules that `main` imports only when a command needs them: an error of one
+# that is not loaded cannot have been raised, and importing it (JAX, Brax, MuJoCo: about 2 s)
+# only to test for it would make every early mistake, an unknown command or a missing run
+# directory, wait for them.
+_LAZY_ERRORS = (("sea_jax.app.session", "ConfigError"), ("sea_jax.sim.render", "RenderError"))
+
+
 def _message(e: Exception, debug: bool) -> str:
-  from sea_jax.sim import render
-  from sea_jax.app import session
-  if isinstance(e, (CliError, runs.RunError, session.ConfigError, render.RenderError)):
+  own = (CliError, runs.RunError) + tuple(
+      getattr(sys.modules[name], error) for name, error in _LAZY_ERRORS if name in sys.modules)
+  if isinstance(e, own):
     return _one_line(str(e), 600)
   if isinstance(e, ValueError):  # a config's validation that reached us unwrapped
     return _one_line(str(e), 600)
@@ -347,7 +353,8 @@ def _message(e: Exception, debug: bool) -> str:
 
 @functools.cache
 def _quiet() -> None:
-  """Quiets what the heavy imports print: XLA's C++ log lines (e.g. "Loading XLA:CPU AOT result"
+  """Quiets what the heavy imports print (each command calls it before its first heavy import,
+  after the checks of its arguments that need none): XLA's C++ log lines (e.g. "Loading XLA:CPU AOT result"
   at every hit of the persistent compilation cache; set before JAX loads), absl's WARNING lines
   (orbax's), and MJX's "Failed to import warp" where the optional warp is absent."""
   os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
@@ -608,6 +615,7 @@ def _demo_alias(argv: Sequence[str]) -> list[str]:
 
 
 def cmd_train(argv: Sequence[str], context: _Context) -> int:
+  _quiet()
   from sea_jax.app import session
 
   prog = f"{PROG} train"
@@ -705,10 +713,11 @@ def _status(console, text: str):
 
 
 def cmd_eval(argv: Sequence[str], context: _Context) -> int:
+  args = _parse(EvalArgs, argv, f"{PROG} eval")
+  run_dir = runs.check_run_dir(args.run_dir)  # before the heavy imports
+  _quiet()
   from sea_jax.app import evaluate, session
 
-  args = _parse(EvalArgs, argv, f"{PROG} eval")
-  run_dir = runs.check_run_dir(args.run_dir)
   session.load_spec(run_dir)  # a corrupt config is named before anything slow
   out = pathlib.Path(args.out) if args.out else run_dir / "eval"
   session.setup_compilation_cache()
@@ -754,11 +763,12 @@ def _print_eval_table(console, summary: dict[str, Any]) -> None:
 
 
 def cmd_render(argv: Sequence[str], context: _Context) -> int:
+  args = _parse(RenderArgs, argv, f"{PROG} render")
+  run_dir = runs.check_run_dir(args.run_dir)  # before the heavy imports
+  _quiet()
   from sea_jax.sim import render
   from sea_jax.app import evaluate, session
 
-  args = _parse(RenderArgs, argv, f"{PROG} render")
-  run_dir = runs.check_run_dir(args.run_dir)
   session.load_spec(run_dir)
   out = pathlib.Path(args.out) if args.out else (
       run_dir / "videos" / f"episode-{args.episode}-{args.policy}.{args.format}")
@@ -804,6 +814,7 @@ def cmd_bench(argv: Sequence[str], context: _Context) -> int:
   The options are first parsed here with the script's own config dataclass (`BenchConfig`), so
   `--help` lists them and a bad option is one line and exit code 2, as for every command.
   """
+  _quiet()
   script = BENCHMARK_SCRIPT
   if not script.is_file():
     raise CliError(f"{script} does not exist: {PROG} bench runs the throughput benchmark of the "
