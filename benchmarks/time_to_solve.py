@@ -103,8 +103,9 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   `overrides` (`--set FIELD=VALUE`) applied last.
 
   PPO and SAC: the modules' defaults (tuned on `reach` in position mode); on `seed` in torque
-  mode, PPO holds each torque for 5 control steps instead of 20 (SAC's default target entropy
-  follows the action mode by itself, `sac.default_target_entropy`). DDPG and TD3: the DDPG
+  mode, PPO's `ppo.TORQUE_SETTINGS` (each torque held for 5 control steps instead of 20, 8 SGD
+  passes instead of 16; SAC's default target entropy follows the action mode by itself,
+  `sac.default_target_entropy`). DDPG and TD3: the DDPG
   module's `SEA_SETTINGS`; `ddpg_guided` and `td3_guided` its `GUIDED_SETTINGS` (guided
   exploration, `sea_jax.agents.guided`), `ddpg_mdgps` its `MDGPS_SETTINGS` (the trust region around
   the linearized actor, mirror-descent GPS). The learning-from-demonstration rows
@@ -119,7 +120,7 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   if agent in ("ppo", "ppo_brax"):
     from sea_jax.agents import ppo
     if ACTION_MODES[task] == "torque":
-      config = ppo.PPOConfig(action_repeat=5, discounting=0.95, unroll_length=16, **long)
+      config = ppo.PPOConfig(**ppo.TORQUE_SETTINGS, **long)
     else:
       config = ppo.PPOConfig(**long)
   elif agent == "dmp" or agent.startswith("demo_dpg"):

@@ -262,6 +262,33 @@ def test_every_algorithm_takes_its_flags_and_round_trips_a_resume(algo):
   assert cli._spec_from_args(again).agent == spec.agent
 
 
+def test_torque_mode_starts_from_the_agents_torque_settings(monkeypatch, capsys):
+  # `--env.action-mode torque` starts PPO from `ppo.TORQUE_SETTINGS` (what the time-to-solve
+  # table trains `seed` with), not from its position-mode defaults; a flag still wins.
+  from sea_jax.agents import ppo
+  specs = []
+
+  class Captured(Exception):
+    pass
+
+  def capture(spec, *args, **kwargs):
+    specs.append(spec)
+    raise Captured
+
+  monkeypatch.setattr(session, "TrainSession", capture)
+  for argv in (["--task", "seed", "--env.action-mode", "torque"],
+               ["--task", "seed", "--env.action-mode=torque", "--ppo.unroll-length", "4"],
+               ["--task", "seed"]):
+    with pytest.raises(Captured):
+      cli.cmd_train(argv, cli._Context())
+  torque, flagged, position = (s.agent for s in specs)
+  assert specs[0].env.action_mode == "torque" and specs[2].env.action_mode == "position"
+  assert {k: getattr(torque, k) for k in ppo.TORQUE_SETTINGS} == dict(ppo.TORQUE_SETTINGS)
+  assert flagged.unroll_length == 4 and flagged.action_repeat == ppo.TORQUE_SETTINGS["action_repeat"]
+  assert position.action_repeat == ppo.PPOConfig().action_repeat != torque.action_repeat
+  assert position.num_updates_per_batch == ppo.PPOConfig().num_updates_per_batch
+
+
 def test_a_demo_dpg_run_is_evaluated_beside_its_dmp_alone(tmp_path, capsys):
   from sea_jax.app import evaluate
   small = ["--demo-dpg.num-envs", 8, "--demo-dpg.steps-per-chunk", 4, "--demo-dpg.batch-size", 8,

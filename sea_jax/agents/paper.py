@@ -18,7 +18,7 @@ step per env step (their Algorithm 1); for PPO the adaptive-KL-penalty objective
 2017, sec. 4) on batches of one env's 2048 steps, one minibatch.
 
 Each cause switches one of those to this project's choice (the settings its agents solve `seed`
-with, `ddpg.SEA_SETTINGS` and `benchmarks/time_to_solve.py`'s PPO settings for `seed`):
+with, `ddpg.SEA_SETTINGS` and PPO's torque-mode settings for `seed` with 16 SGD passes):
 `real_rotors` (the arm's real rotor inertias, no clamp), `shaped_reward` (the bounded shaped
 reward), `parallel_envs` (128 envs and 2 gradient steps per vectorized step for DDPG; 512 envs,
 unrolls of 16 steps and 8 minibatches for PPO), `action_repeat` (each action held for 5 control
@@ -64,8 +64,9 @@ _PROJECT: Mapping[str, Mapping[str, Any]] = types.MappingProxyType({
         objective="kl_penalty", action_repeat=5, discounting=0.95, unroll_length=16)),
 })
 """The project's settings the presets start from (besides `ddpg.SEA_SETTINGS` / `PPOConfig()`):
-PPO's `seed` settings of `benchmarks/time_to_solve.py`; the paper's noise and objective, which
-every row keeps."""
+PPO's torque-mode settings (`ppo.TORQUE_SETTINGS` with 16 SGD passes, as the reproduction
+study measured them; the time-to-solve table runs 8 since session 17); the paper's noise and
+objective, which every row keeps."""
 
 CAUSES = ("real_rotors", "shaped_reward", "parallel_envs", "action_repeat", "obs_normalization")
 """The paper's choices that this project makes differently, each switchable on its own."""

@@ -55,7 +55,8 @@ import dataclasses
 import functools
 import math
 import time
-from typing import Any, Callable, NamedTuple, Optional
+import types
+from typing import Any, Callable, Mapping, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -210,6 +211,18 @@ class PPOConfig(base.RunConfig):
   def env_steps_per_chunk(self) -> int:
     """Env steps of one chunk."""
     return self.env_steps_per_iteration * self.iterations_per_chunk
+
+
+TORQUE_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
+    action_repeat=5, discounting=0.95, unroll_length=16, num_updates_per_batch=8))
+"""Overrides of the defaults (tuned in position mode) for torque mode (`seed` as TASK_SPEC's
+time-to-solve table runs it; `sea-jax train --env.action-mode torque`): a torque acts at once,
+so each is held for 5 control steps instead of 20 (20 decisions per second), discounted over
+about the same time (0.95 per decision), 16 decisions per env per rollout; 8 SGD passes over
+each rollout instead of 16 (the updates are 70% of a torque-mode chunk: with 8 passes `seed` is
+solved in about 30% less time, from about 15% more env steps; session 17, two same-hour A/Bs of
+3 seeds: 43.4 s [38.5-44.8] against 62.4 s [48.3-62.9], and in a slower hour 2/3 against 0/3
+seeds solved within 120 s)."""
 
 
 # --------------------------------------------------------------------------------------------

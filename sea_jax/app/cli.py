@@ -497,13 +497,16 @@ def _algo_module(algo: str):
     raise CliError(str(e)) from None
 
 
-def _default_agent_config(algo: str):
+def _default_agent_config(algo: str, action_mode: Optional[str] = None):
   """The CLI's default config of an algorithm: the module's tuned settings for the SEA tasks
-  (`ddpg.SEA_SETTINGS`) where it has them, and a run that stops once it solves the task
-  (TASK_SPEC's 90%), so that a plain `sea-jax train` ends when it has a controller."""
+  (`ddpg.SEA_SETTINGS`) where it has them, in torque mode its `TORQUE_SETTINGS` over them
+  (`ppo.TORQUE_SETTINGS`), and a run that stops once it solves the task (TASK_SPEC's 90%), so
+  that a plain `sea-jax train` ends when it has a controller."""
   from sea_jax.envs import evaluation
   module, config_cls = _algo_module(algo)
   overrides = dict(getattr(module, "SEA_SETTINGS", {}))
+  if action_mode == "torque":
+    overrides.update(getattr(module, "TORQUE_SETTINGS", {}))
   overrides["stop_success_rate"] = evaluation.SOLVE_RATE
   overrides.update(dict(ALGOS[algo].fixed))
   return config_cls(**overrides)
@@ -521,14 +524,16 @@ def _preset_defaults(algo: str, preset: str) -> tuple[Any, Any]:
   return env_config, agent
 
 
-def _train_args_class(algo: str, preset: Optional[str] = None) -> type:
+def _train_args_class(algo: str, preset: Optional[str] = None,
+                      action_mode: Optional[str] = None) -> type:
   """`TrainOptions` plus `--algo`, `--task`, `--env.*` and the algorithm's config (`--<algo>.*`),
-  their defaults the tuned ones or `preset`'s."""
+  their defaults the tuned ones for `action_mode` (`--env.action-mode`) or `preset`'s."""
   from sea_jax.envs import env as env_lib
   _, config_cls = _algo_module(algo)
   env_flags = _env_flags_class()
   if preset is None:
-    default, default_env, default_task = _default_agent_config(algo), env_flags(), DEFAULT_TASK
+    default, default_env, default_task = (_default_agent_config(algo, action_mode), env_flags(),
+                                          DEFAULT_TASK)
   else:
     env_config, default = _preset_defaults(algo, preset)
     default_env, default_task = env_flags.from_config(env_config), env_config.task
@@ -637,7 +642,8 @@ def cmd_train(argv: Sequence[str], context: _Context) -> int:
   preset = _peek(argv, "--preset")
   if preset is not None and stored is not None:
     raise CliError(f"--preset {preset} sets up a new run; it cannot go with --resume {resume}")
-  cls = _train_args_class(algo, preset if preset in ("paper",) else None)
+  cls = _train_args_class(algo, preset if preset in ("paper",) else None,
+                          _peek(argv, "--env.action-mode"))
   default = _args_from_spec(stored, cls, resume) if stored else None
   args = _parse(cls, argv, prog, default)
   if stored is None:
