@@ -57,6 +57,7 @@ def results_untouched():
 @pytest.mark.parametrize("script, flags", [
     ("throughput.py", ("--quick", "--num-envs", "--backends", "--out")),
     ("dmp.py", ("--quick", "--batches", "--out")),
+    ("chunk_ab.py", ("--agent", "--task", "--variant", "--rounds", "--quick", "--out")),
 ])
 def test_help_lists_the_options(script, flags):
   out = _help(BENCH / script)
@@ -175,3 +176,48 @@ def test_every_gpu_step_names_a_benchmark_and_options_it_has():
       names = argv[argv.index("--backends") + 1:]
       names = names[:next((i for i, a in enumerate(names) if a.startswith("--")), len(names))]
       assert names and set(names) <= set(backends), names
+
+
+def _load_script(name: str):
+  import importlib.util
+  spec = importlib.util.spec_from_file_location(name.removesuffix(".py"), BENCH / name)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module
+
+
+def test_chunk_ab_alternates_the_variants_programs_in_one_process():
+  # `measure` in-process (main would turn the test session's compilation cache off).
+  chunk_ab = _load_script("chunk_ab.py")
+  variants = [{}, chunk_ab.parse_variant("num_updates_per_batch=2; learning_rate=1e-3")]
+  assert variants[1] == {"num_updates_per_batch": 2, "learning_rate": 1e-3}
+  rows = chunk_ab.measure("ppo", "seed", variants, rounds=3, quick=True)
+  base, variant = rows
+  assert base["variant"] == "base" and base["ratio_to_base"] == 1.0
+  assert variant["variant"] == "num_updates_per_batch=2; learning_rate=0.001"
+  # 8 envs x 4 decisions x 5 control steps x 2 iterations, for both: the same rollouts.
+  assert base["env_steps_per_chunk"] == variant["env_steps_per_chunk"] == 320
+  for row in rows:
+    assert len(row["chunk_s"]) == 3 and min(row["chunk_s"]) == row["chunk_min_s"] > 0
+    assert row["env_steps_per_s"] == pytest.approx(320 / row["chunk_median_s"])
+    assert row["compile_s"] > 0
+  assert variant["ratio_to_base"] == pytest.approx(variant["chunk_median_s"]
+                                                   / base["chunk_median_s"])
+  table = chunk_ab.format_table(rows).splitlines()
+  assert table[0].startswith("variant") and table[2].startswith("base ")
+  assert table[3].startswith("num_updates_per_batch=2; learning_rate=0.001")
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--variant", "nonsense=3"], "--variant: PPOConfig has no field 'nonsense'"),
+    (["--task", "seed", "--variant", "num_envs=0"], "num_envs: got 0"),
+    (["--variant", ";"], "expected FIELD=VALUE"),
+    ([], "give at least one"),
+    (["--variant", "num_envs=256", "--rounds", "0"], "--rounds: got 0"),
+])
+def test_chunk_ab_refuses_bad_variants_before_compiling(argv, expected, capsys):
+  chunk_ab = _load_script("chunk_ab.py")
+  with pytest.raises(SystemExit) as exit_:
+    chunk_ab.main(argv)
+  err = capsys.readouterr().err
+  assert exit_.value.code == 2 and expected in err, err

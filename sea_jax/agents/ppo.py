@@ -219,10 +219,10 @@ TORQUE_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
 time-to-solve table runs it; `sea-jax train --env.action-mode torque`): a torque acts at once,
 so each is held for 5 control steps instead of 20 (20 decisions per second), discounted over
 about the same time (0.95 per decision), 16 decisions per env per rollout; 8 SGD passes over
-each rollout instead of 16 (the updates are 70% of a torque-mode chunk: with 8 passes `seed` is
-solved in about 30% less time, from about 15% more env steps; session 17, two same-hour A/Bs of
-3 seeds: 43.4 s [38.5-44.8] against 62.4 s [48.3-62.9], and in a slower hour 2/3 against 0/3
-seeds solved within 120 s)."""
+each rollout instead of 16 (the updates are most of a torque-mode chunk: a chunk with 8 costs
+0.51x one with 16, `benchmarks/chunk_ab.py`, and `seed` needs about 15% more env steps, so it is
+solved in a quarter to a third less time; session 17's A/Bs over 3 seeds, README "Time to
+solve")."""
 
 
 # --------------------------------------------------------------------------------------------
