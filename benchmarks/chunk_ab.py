@@ -64,7 +64,7 @@ def measure(agent: str, task: str, variants: list[dict[str, Any]], rounds: int,
   env = make.make_env(env_config)
   runs = []
   for overrides in variants:  # every program compiled before any is timed
-    config = time_to_solve._replace_fields(base, overrides)
+    config = time_to_solve.with_overrides(base, overrides)
     trainer = module.make_trainer(config, env)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
@@ -127,9 +127,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.error(f"--rounds: got {args.rounds}, expected an integer >= 1")
   try:
     variants = [{}] + [parse_variant(v) for v in args.variant]
-    base = time_to_solve.agent_config(args.agent, args.task)
     for overrides in variants[1:]:  # a bad field or value is named before anything compiles
-      time_to_solve._replace_fields(base, overrides)
+      time_to_solve.agent_config(args.agent, args.task, overrides)
   except ValueError as e:
     parser.error(str(e).replace("--set:", "--variant:"))
 

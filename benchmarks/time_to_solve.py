@@ -145,8 +145,12 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
     from sea_jax.envs import env as env_lib
     horizon = env_lib.EnvConfig(task=task).horizon
     config = dataclasses.replace(config, steps_per_chunk=horizon // config.action_repeat)
-  if not overrides:
-    return config
+  return with_overrides(config, overrides) if overrides else config
+
+
+def with_overrides(config, overrides: dict[str, Any]):
+  """`config` with `overrides` (`--set FIELD=VALUE` items; `a.b` names field `b` of the
+  dataclass in field `a`), each checked by the config's own validation."""
   # Sequences arrive as JSON lists from the driver; the configs take tuples.
   overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
   return _replace_fields(config, overrides)

@@ -353,10 +353,11 @@ def _message(e: Exception, debug: bool) -> str:
 
 @functools.cache
 def _quiet() -> None:
-  """Quiets what the heavy imports print (each command calls it before its first heavy import,
-  after the checks of its arguments that need none): XLA's C++ log lines (e.g. "Loading XLA:CPU AOT result"
-  at every hit of the persistent compilation cache; set before JAX loads), absl's WARNING lines
-  (orbax's), and MJX's "Failed to import warp" where the optional warp is absent."""
+  """Quiets what the heavy imports print: XLA's C++ log lines (e.g. "Loading XLA:CPU AOT
+  result" at every hit of the persistent compilation cache; set before JAX loads), absl's
+  WARNING lines (orbax's), and MJX's "Failed to import warp" where the optional warp is absent.
+  Each command calls it before its first heavy import, after the checks of its arguments that
+  need none."""
   os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
   with contextlib.redirect_stdout(io.StringIO()):
     import mujoco.mjx  # noqa: F401
