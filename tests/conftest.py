@@ -23,6 +23,13 @@ jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
+# `sea-jax train` keeps its chunk and evaluation as exported programs between processes
+# (`sea_jax.agents.programs`), keyed by a fingerprint of the package's code: on CI every commit
+# is new code, so every lookup would miss and pay the export on top of the tracing. The tests
+# (and the processes they start, which inherit this) trace as before;
+# `tests/test_programs.py` turns it on where it tests it.
+os.environ["SEA_JAX_PROGRAM_CACHE"] = "off"
+
 # Python's garbage collector as `sea-jax` sets it (`cli.tune_gc`: a young generation of 10,000
 # objects instead of 700): at the default it took 11% of the PPO/SAC and guided-exploration test
 # files' time, most of it in full collections over every cached jaxpr; with it, 3%. The worker

@@ -58,6 +58,7 @@ def results_untouched():
     ("throughput.py", ("--quick", "--num-envs", "--backends", "--out")),
     ("dmp.py", ("--quick", "--batches", "--out")),
     ("chunk_ab.py", ("--agent", "--task", "--variant", "--rounds", "--quick", "--out")),
+    ("warm_start.py", ("--runs", "--repeats", "--out")),
 ])
 def test_help_lists_the_options(script, flags):
   out = _help(BENCH / script)
@@ -219,5 +220,47 @@ def test_chunk_ab_refuses_bad_variants_before_compiling(argv, expected, capsys):
   chunk_ab = _load_script("chunk_ab.py")
   with pytest.raises(SystemExit) as exit_:
     chunk_ab.main(argv)
+  err = capsys.readouterr().err
+  assert exit_.value.code == 2 and expected in err, err
+
+
+def test_warm_start_runs_each_start_with_its_caches_in_order():
+  warm_start = _load_script("warm_start.py")
+  calls = []
+
+  def run(argv, env, run_dir):
+    calls.append((argv, env["SEA_JAX_CACHE_DIR"], env["SEA_JAX_PROGRAM_CACHE"], run_dir))
+    n = len(calls)
+    return {"chunk_s": float(n), "eval_s": n / 10, "wall_s": 10.0 * n}
+
+  rows = warm_start.measure("ddpg", "seed", "torque", repeats=2, run=run)
+  assert [r["phase"] for r in rows] == ["cold", "warm XLA", "programs, 1st", "programs, warm"]
+  assert [len(r["runs"]) for r in rows] == [1, 2, 1, 2] and len(calls) == 6
+  xla = {c[1] for c in calls}
+  assert len(xla) == 1  # one XLA cache, warmed by the first run
+  programs = [c[2] for c in calls]
+  assert programs[:3] == ["off"] * 3 and programs[3] == programs[4] == programs[5] != "off"
+  assert pathlib.Path(programs[3]).parent == pathlib.Path(next(iter(xla))).parent
+  argv = calls[0][0]
+  assert argv[argv.index("--algo") + 1] == "ddpg" and argv[argv.index("--task") + 1] == "seed"
+  assert argv[argv.index("--env.action-mode") + 1] == "torque"
+  assert argv[argv.index("--max-chunks") + 1] == "1" and "--ddpg.eval-every" in argv
+  assert len({c[3] for c in calls}) == 6  # a run directory each
+  assert rows[1]["chunk_s"] == 2.5 and rows[3]["wall_s"] == 55.0  # medians of the repeats
+  table = warm_start.format_table(rows).splitlines()
+  assert table[0].startswith("run") and "programs, warm" in table[-1]
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--runs", "ppo"], "expected ALGO:TASK"),
+    (["--runs", "dqn:reach"], "algorithm 'dqn'"),
+    (["--runs", "ppo:fly"], "task 'fly'"),
+    (["--runs", "ppo:reach:velocity"], "action mode 'velocity'"),
+    (["--repeats", "0"], "--repeats: got 0"),
+])
+def test_warm_start_refuses_bad_runs(argv, expected, capsys):
+  warm_start = _load_script("warm_start.py")
+  with pytest.raises(SystemExit) as exit_:
+    warm_start.main(argv)
   err = capsys.readouterr().err
   assert exit_.value.code == 2 and expected in err, err

@@ -34,6 +34,7 @@ from jax.sharding import Mesh
 from sea_jax.envs import env as env_lib
 from sea_jax.envs import evaluation
 from sea_jax.agents import parallel
+from sea_jax.agents import programs as programs_lib
 
 Policy = Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
 """`policy(obs [..., obs_size], rng) -> (action [..., action_size], extras)`, Brax's shape."""
@@ -291,7 +292,9 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
                progress_fn: Optional[ProgressFn] = None, start: Optional[float] = None, *,
                hooks: Optional[Hooks] = None, state: Any = None, first_chunk: int = 0,
                evaluate_fn: Optional[Callable[[Any], Mapping[str, jax.Array]]] = None,
-               eval_at_start: Optional[bool] = None) -> tuple[Any, dict[str, float]]:
+               eval_at_start: Optional[bool] = None,
+               programs: Optional[programs_lib.ProgramCache] = None
+               ) -> tuple[Any, dict[str, float]]:
   """The one host loop over a trainer: init, chunks, evaluations, and the caller's hooks.
 
   Not pure: compiles (ahead of time, timed), runs chunks, evaluates, calls `progress_fn` and
@@ -322,6 +325,9 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
       `trainer.evaluate_params`, e.g. `task_spec_evaluation` with other episodes.
     eval_at_start: evaluate before the first chunk; default: when `state` is None and
       `config.eval_every > 0`.
+    programs: where the chunk and the evaluation are kept as exported programs between
+      processes (`programs.ProgramCache`: a warm start then traces neither); the caller's key
+      must describe the trainer and `evaluate_fn`. Default: none, both are traced.
 
   Returns:
     The final `TrainState` and the last metrics.
@@ -338,14 +344,15 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
     state = jax.jit(trainer.init)(rng)
   phase("compile")
   t0 = time.monotonic()
-  chunk = _Background(
-      lambda: jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()).result()
+  chunk = _Background(lambda: programs_lib.compile_program(
+      "chunk", trainer.chunk, (state,), donate_argnums=(0,), cache=programs)).result()
   compiled = {"compile/chunk_s": time.monotonic() - t0}
   example_params = trainer.policy_params(state)  # host copies: `state` is donated to the chunk
 
   def compile_eval():
     t0 = time.monotonic()
-    fn = jax.jit(evaluate_fn or trainer.evaluate_params).lower(example_params).compile()
+    fn = programs_lib.compile_program("evaluate", evaluate_fn or trainer.evaluate_params,
+                                      (example_params,), cache=programs)
     return fn, time.monotonic() - t0
 
   eval_compile = _Background(compile_eval)

@@ -20,13 +20,15 @@ Public API:
   `restore_state(setup, run_dir, chunk, fallback, notify)`: a checkpoint's `TrainState`.
   `eval_schedule(spec)`: episodes and seed of the evaluations during training.
   `TrainSession(...).run() -> exit code`.
-  `setup_compilation_cache()`: XLA's persistent compilation cache for the commands.
+  `setup_compilation_cache()`: XLA's persistent compilation cache for the commands;
+    `program_cache(spec, ...)`: a training run's exported programs (no tracing when warm).
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -39,6 +41,7 @@ from typing import Any, Callable, Optional, Sequence
 
 from sea_jax.agents import loop
 from sea_jax.agents import population
+from sea_jax.agents import programs as programs_lib
 from sea_jax.agents import registry
 from sea_jax.envs import env as env_lib
 from sea_jax.envs import make
@@ -271,6 +274,34 @@ def _setup_key(spec: RunSpec) -> str:
                      "sweep": spec.options.get("sweep"),
                      "devices": [str(d) for d in jax.devices()], "files": files},
                     sort_keys=True, default=str)
+
+
+def program_cache(spec: RunSpec, eval_episodes: int, eval_seed: int
+                  ) -> Optional[programs_lib.ProgramCache]:
+  """Where a training run keeps its chunk and evaluation as exported programs
+  (`agents.programs.ProgramCache`), so that a warm start, a `--resume` or the same config again
+  traces neither: `$SEA_JAX_PROGRAM_CACHE`, or beside XLA's persistent cache
+  (`~/.cache/sea_jax/xla-programs`). None (trace as usual) where XLA's cache is off, where
+  `SEA_JAX_PROGRAM_CACHE` is `off`, and for runs over several processes (each process must
+  compile the same program, and `jax.export` is a single-process tool).
+
+  Its key is the setup's (`make_setup`: algorithm, env and agent configs, population, devices)
+  with the content of any file the agent reads and the evaluation's episodes and seed."""
+  import jax
+
+  setting = (os.environ.get("SEA_JAX_PROGRAM_CACHE") or "").strip()
+  xla = jax.config.jax_compilation_cache_dir
+  if not xla or setting.lower() in ("0", "off", "none", "false") or jax.process_count() > 1:
+    return None
+  directory = setting or f"{str(xla).rstrip(os.sep)}-programs"
+  files = []
+  for value in dataclasses.asdict(spec.agent).values():
+    if isinstance(value, (str, os.PathLike)) and os.path.isfile(value):
+      with open(value, "rb") as f:
+        files.append(hashlib.sha256(f.read()).hexdigest())
+  key = json.dumps({"setup": _setup_key(spec), "files": files, "eval_episodes": eval_episodes,
+                    "eval_seed": eval_seed}, sort_keys=True)
+  return programs_lib.ProgramCache(directory, key)
 
 
 def forget_setups() -> None:
@@ -555,6 +586,9 @@ class TrainSession:
         row["eval/solved"] = float(m["eval/success_rate"] >= evaluation.SOLVE_RATE
                                    and m["eval/episodes"] >= evaluation.EVAL_EPISODES)
         row["time/eval_s"] = m["eval/time_s"]
+        if not track.get("eval_compiled") and "compile/eval_s" in m:
+          track["eval_compiled"] = True  # the evaluation's compile, at this session's first
+          row["time/eval_compile_s"] = m["compile/eval_s"]
       row["time/chunk_s"] = m["train/chunk_s"]
       row["time/sps"] = m["train/sps"]
       row["time/walltime_s"] = walltime0 + p.walltime
@@ -601,7 +635,8 @@ class TrainSession:
         reporter.start()
         state, last = loop.run_chunks(setup.trainer, progress_fn=None, start=t_start,
                                       hooks=hooks, state=state, first_chunk=chunk,
-                                      evaluate_fn=evaluate_fn, eval_at_start=False)
+                                      evaluate_fn=evaluate_fn, eval_at_start=False,
+                                      programs=program_cache(spec, episodes, seed))
     except KeyboardInterrupt:  # a second Ctrl-C: no checkpoint of the running chunk
       reporter.close()
       self.aborted = True

@@ -1,0 +1,225 @@
+"""Exported programs kept between processes (`sea_jax.agents.programs`): a hit does not trace,
+computes bitwise what the traced program computes, and every failure of the cache falls back to
+tracing; `sea-jax train` uses it for its chunk and evaluation."""
+
+import json
+import pathlib
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sea_jax.agents import programs
+from sea_jax.app import cli, session
+
+
+class State(NamedTuple):  # a pytree node type that jax.export cannot serialize by itself
+  w: jax.Array
+  steps: jax.Array
+
+
+def _step(traced):
+  def step(state, scale):
+    traced.append(1)  # runs only while JAX traces the function
+    w = jnp.tanh(state.w @ state.w * scale) + 0.01
+    return State(w, state.steps + 1), {"loss": jnp.sum(w), "steps": state.steps}
+  return step
+
+
+def _state():
+  return State(jnp.linspace(-1, 1, 64, dtype=jnp.float32).reshape(8, 8), jnp.zeros((), jnp.int32))
+
+
+@pytest.fixture(autouse=True)
+def _fresh_process_memory():
+  programs._COMPILED.clear()  # as in a new process
+  yield
+  programs._COMPILED.clear()
+
+
+def _assert_same(a, b):
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_a_hit_does_not_trace_and_computes_what_the_traced_program_does(tmp_path):
+  expected = jax.jit(_step([]))(_state(), 0.5)
+  traced = []
+  cache = programs.ProgramCache(tmp_path, "toy")
+  fn = cache.compile("step", _step(traced), (_state(), 0.5))
+  assert (cache.hits, cache.misses, cache.failures) == (0, 1, 0) and traced
+  files = list(tmp_path.glob(f"step-*{programs.SUFFIX}"))
+  assert len(files) == 1 and files[0] == cache.path("step", (_state(), 0.5))
+  _assert_same(fn(_state(), 0.5), expected)
+
+  programs._COMPILED.clear()  # a new process: the file, not the memory
+  traced.clear()
+  again = programs.ProgramCache(tmp_path, "toy")
+  fn = again.compile("step", _step(traced), (_state(), 0.5))
+  assert (again.hits, again.misses) == (1, 0) and not traced
+  out = fn(_state(), 0.5)
+  assert isinstance(out[0], State) and set(out[1]) == {"loss", "steps"}  # the output's tree
+  _assert_same(out, expected)
+  # In the same process the compiled program is kept: no read, no compile.
+  assert again.compile("step", _step(traced), (_state(), 0.5)) is fn and not traced
+
+
+def test_the_key_covers_the_callers_key_the_inputs_and_the_code(tmp_path, monkeypatch):
+  cache = programs.ProgramCache(tmp_path, "toy")
+  base = cache.path("step", (_state(), 0.5))
+  wider = State(jnp.zeros((16, 16)), jnp.zeros((), jnp.int32))
+  others = {
+      "name": cache.path("other", (_state(), 0.5)),
+      "key": programs.ProgramCache(tmp_path, "toy2").path("step", (_state(), 0.5)),
+      "shape": cache.path("step", (wider, 0.5)),
+      "dtype": cache.path("step", (_state()._replace(steps=jnp.zeros((), jnp.int16)), 0.5)),
+      "tree": cache.path("step", ((_state().w, _state().steps), 0.5)),
+  }
+  with jax.enable_x64(True):
+    others["x64"] = cache.path("step", (_state(), 0.5))
+  monkeypatch.setattr(programs, "code_fingerprint", lambda: "edited")
+  others["code"] = cache.path("step", (_state(), 0.5))
+  assert all(p != base for p in others.values()), others
+  assert len(set(others.values())) == len(others)
+  # Only the values of the inputs are not part of it.
+  monkeypatch.undo()
+  assert cache.path("step", (State(_state().w + 1, _state().steps + 3), 0.25)) == base
+
+
+def test_the_fingerprint_follows_the_package_files(tmp_path, monkeypatch):
+  fp = programs.code_fingerprint()
+  assert fp == programs.code_fingerprint() and len(fp) == 64
+  package = tmp_path / "sea_jax"
+  (package / "agents").mkdir(parents=True)
+  (package / "agents" / "programs.py").write_text("x = 1\n")
+  monkeypatch.setattr(programs, "__file__", str(package / "agents" / "programs.py"))
+  programs.code_fingerprint.cache_clear()
+  try:
+    first = programs.code_fingerprint()
+    programs.code_fingerprint.cache_clear()
+    (package / "agents" / "programs.py").write_text("x = 2\n")
+    assert programs.code_fingerprint() != first
+  finally:
+    programs.code_fingerprint.cache_clear()
+
+
+def test_donated_inputs_are_donated(tmp_path):
+  cache = programs.ProgramCache(tmp_path, "toy")
+  state = _state()
+  fn = cache.compile("step", _step([]), (state, 0.5), donate_argnums=(0,))
+  new, _ = fn(state, 0.5)
+  assert state.w.is_deleted() and not new.w.is_deleted()
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "renamed"])
+def test_a_damaged_file_is_written_again(tmp_path, damage):
+  traced = []
+  cache = programs.ProgramCache(tmp_path, "toy")
+  cache.compile("step", _step(traced), (_state(), 0.5))
+  path = cache.path("step", (_state(), 0.5))
+  if damage == "garbage":
+    path.write_bytes(b"not a program")
+  elif damage == "truncated":
+    path.write_bytes(path.read_bytes()[:1000])
+  else:  # another program's file under this name
+    other = cache.path("step", (State(jnp.zeros((4, 4)), jnp.zeros((), jnp.int32)), 0.5))
+    cache.compile("step", _step([]), (State(jnp.zeros((4, 4)), jnp.zeros((), jnp.int32)), 0.5))
+    path.write_bytes(other.read_bytes())
+  programs._COMPILED.clear()
+  traced.clear()
+  again = programs.ProgramCache(tmp_path, "toy")
+  fn = again.compile("step", _step(traced), (_state(), 0.5))
+  assert (again.hits, again.misses, again.failures) == (0, 1, 0) and traced
+  _assert_same(fn(_state(), 0.5), jax.jit(_step([]))(_state(), 0.5))
+  programs._COMPILED.clear()
+  assert programs._load(path) is not None  # written again, readable
+
+
+def test_an_unwritable_directory_or_an_unexportable_program_only_costs_the_cache(tmp_path):
+  blocked = tmp_path / "a-file"
+  blocked.write_text("")
+  cache = programs.ProgramCache(blocked / "programs", "toy")  # cannot be created
+  fn = cache.compile("step", _step([]), (_state(), 0.5))
+  assert cache.misses == 1
+  _assert_same(fn(_state(), 0.5), jax.jit(_step([]))(_state(), 0.5))
+
+  def with_callback(x):  # a host callback: jax.export refuses it
+    jax.debug.callback(lambda v: None, x)
+    return x * 2
+
+  cache = programs.ProgramCache(tmp_path / "ok", "toy")
+  fn = cache.compile("cb", with_callback, (jnp.ones(3),))
+  assert cache.failures == 1 and not list((tmp_path / "ok").glob("*" + programs.SUFFIX))
+  np.testing.assert_array_equal(np.asarray(fn(jnp.ones(3))), [2.0, 2.0, 2.0])
+
+
+# ------------------------------------------------------------------------------- the session
+
+TINY = ["train", "--algo", "ddpg", "--task", "reach", "--env.backend", "fused",
+        "--env.episode-length", "20", "--ddpg.num-timesteps", "160", "--ddpg.num-envs", "4",
+        "--ddpg.steps-per-chunk", "20", "--ddpg.action-repeat", "1", "--ddpg.warmup-steps", "40",
+        "--ddpg.replay-size", "1000", "--ddpg.batch-size", "16",
+        "--ddpg.actor-hidden-sizes", "16", "--ddpg.critic-hidden-sizes", "16",
+        "--ddpg.eval-every", "2", "--eval-episodes", "4"]
+
+
+def _rows(run_dir: pathlib.Path):
+  rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+  return [{k: v for k, v in r.items() if k.startswith(("train/", "eval/episode"))
+           and not k.endswith(("_s", "sps"))} for r in rows]
+
+
+def test_a_training_run_started_again_traces_neither_its_chunk_nor_its_evaluation(
+    tmp_path, monkeypatch, capsys):
+  store = tmp_path / "programs"
+  monkeypatch.setenv("SEA_JAX_PROGRAM_CACHE", str(store))
+  exported = []
+  real_export = jax.export.export
+  monkeypatch.setattr(jax.export, "export",
+                      lambda *a, **k: exported.append(1) or real_export(*a, **k))
+  session.forget_setups()
+  assert cli.main([*TINY, "--runs-dir", str(tmp_path), "--name", "first"]) == 0
+  names = sorted(p.name.split("-")[0] for p in store.glob("*" + programs.SUFFIX))
+  assert names == ["chunk", "evaluate"] and len(exported) == 2
+
+  programs._COMPILED.clear()  # as a new process would: the files only
+  session.forget_setups()
+  exported.clear()
+  assert cli.main([*TINY, "--runs-dir", str(tmp_path), "--name", "again"]) == 0
+  assert not exported  # both programs came from the files
+  assert _rows(tmp_path / "again") == _rows(tmp_path / "first")  # bitwise the same run
+
+  # Off: traced as before, nothing written, the same numbers.
+  monkeypatch.setenv("SEA_JAX_PROGRAM_CACHE", "off")
+  session.forget_setups()
+  assert cli.main([*TINY, "--runs-dir", str(tmp_path), "--name", "off"]) == 0
+  assert not exported and len(list(store.iterdir())) == 2
+  assert _rows(tmp_path / "off") == _rows(tmp_path / "first")
+  capsys.readouterr()
+
+
+def test_the_program_cache_is_off_without_the_xla_cache_and_over_several_processes(monkeypatch):
+  from sea_jax.agents import ddpg
+  from sea_jax.envs import env as env_lib
+  spec = session.RunSpec(algo="ddpg", env=env_lib.EnvConfig(task="reach"),
+                         agent=ddpg.DDPGConfig(), options=dict(session.RUN_OPTIONS))
+  monkeypatch.delenv("SEA_JAX_PROGRAM_CACHE")
+  on = session.program_cache(spec, 256, 0)
+  assert on is not None
+  assert str(on.directory) == str(jax.config.jax_compilation_cache_dir).rstrip("/") + "-programs"
+  assert session.program_cache(spec, 256, 0).key == on.key
+  assert session.program_cache(spec, 64, 0).key != on.key  # the evaluation is part of it
+  monkeypatch.setenv("SEA_JAX_PROGRAM_CACHE", "off")
+  assert session.program_cache(spec, 256, 0) is None
+  monkeypatch.delenv("SEA_JAX_PROGRAM_CACHE")
+  with monkeypatch.context() as m:
+    m.setattr(jax, "process_count", lambda: 2)
+    assert session.program_cache(spec, 256, 0) is None
+  xla = jax.config.jax_compilation_cache_dir
+  jax.config.update("jax_compilation_cache_dir", None)  # read by program_cache only
+  try:
+    assert session.program_cache(spec, 256, 0) is None
+  finally:
+    jax.config.update("jax_compilation_cache_dir", xla)
