@@ -159,22 +159,23 @@ class ProgramCache:
         return _COMPILED[key]
       loaded = _load(path)
       if loaded is not None:
-        exported, out_tree = loaded
-        compiled = jax.jit(exported.call, donate_argnums=donate).lower(*leaves).compile()
-        self.hits += 1
-        return _keep(key, _on_leaves(compiled, out_tree))
-      out_trees: list = []
-      exported = jax.export.export(jax.jit(_flat(fn, tree, out_trees),
-                                           donate_argnums=donate))(*leaves)
-      serialized = exported.serialize()
+        (exported, out_tree), serialized = loaded, None
+      else:
+        out_trees: list = []
+        exported = jax.export.export(jax.jit(_flat(fn, tree, out_trees),
+                                             donate_argnums=donate))(*leaves)
+        serialized, out_tree = exported.serialize(), out_trees[-1]
+      compiled = jax.jit(exported.call, donate_argnums=donate).lower(*leaves).compile()
     except Exception as e:  # noqa: BLE001 - a program jax.export cannot take, ...
       self.failures += 1
       self.last_error = e
       return compile_program(name, fn, args, donate_argnums)
-    _store(path, (FORMAT, path.name, serialized, out_trees[-1]))
-    compiled = jax.jit(exported.call, donate_argnums=donate).lower(*leaves).compile()
-    self.misses += 1
-    return _keep(key, _on_leaves(compiled, out_trees[-1]))
+    if serialized is None:
+      self.hits += 1
+    else:  # written once it has compiled
+      _store(path, (FORMAT, path.name, serialized, out_tree))
+      self.misses += 1
+    return _keep(key, _on_leaves(compiled, out_tree))
 
 
 KEEP_COMPILED = 16
