@@ -34,6 +34,7 @@ from typing import Any, Optional
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import breakdown  # noqa: E402  (its --quick sizes)
+import tables  # noqa: E402
 import time_to_solve  # noqa: E402  (the benchmark's agent settings)
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
@@ -103,9 +104,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
   body = [(r["variant"], f"{r['compile_s']:.1f}", f"{r['chunk_median_s']:.3f}",
            f"{r['chunk_min_s']:.3f}", f"{r['env_steps_per_chunk']:,}",
            f"{r['env_steps_per_s']:,.0f}", f"{r['ratio_to_base']:.2f}") for r in rows]
-  widths = [max(len(str(c)) for c in col) for col in zip(head, *body)]
-  lines = ["  ".join(str(c).ljust(w) for c, w in zip(line, widths)) for line in (head, *body)]
-  return "\n".join([lines[0], "-" * len(lines[0]), *lines[1:]])
+  return tables.aligned(head, body)
 
 
 def main(argv: Optional[list[str]] = None) -> int:

@@ -31,6 +31,9 @@ import tempfile
 import time
 from typing import Any, Callable, Optional, Sequence
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import tables  # noqa: E402
+
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 PHASES = (("cold", False), ("warm XLA", False), ("programs, 1st", True),
           ("programs, warm", True))
@@ -101,9 +104,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
   head = ("run", "start", "chunk compile s", "evaluation compile s", "process s")
   body = [(f"{r['algo']} {r['task']} ({r['mode']})", r["phase"], f"{r['chunk_s']:.2f}",
            f"{r['eval_s']:.2f}", f"{r['wall_s']:.1f}") for r in rows]
-  widths = [max(len(str(c)) for c in col) for col in zip(head, *body)]
-  lines = ["  ".join(str(c).ljust(w) for c, w in zip(line, widths)) for line in (head, *body)]
-  return "\n".join([lines[0], "-" * len(lines[0]), *lines[1:]])
+  return tables.aligned(head, body)
 
 
 def main(argv: Optional[list[str]] = None) -> int:
