@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import pathlib
 import platform
@@ -143,13 +142,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         f"rounds alternated in one process; {machine['cpu_count']} CPU cores, "
         f"{machine['device']}; load {machine['load_at_start']} -> {machine['load_at_end']})")
   print(format_table(rows))
-  out = pathlib.Path(args.out)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  tmp = out.with_suffix(".tmp")
-  tmp.write_text(json.dumps({"machine": machine, "agent": args.agent, "task": args.task,
-                             "rounds": args.rounds, "quick": args.quick, "rows": rows},
-                            indent=1, default=repr))
-  os.replace(tmp, out)
+  out = tables.write_json(args.out, {"machine": machine, "agent": args.agent, "task": args.task,
+                                     "rounds": args.rounds, "quick": args.quick, "rows": rows})
   print(f"wrote {out}")
   return 0
 

@@ -132,12 +132,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         f"cores; warm starts the median of {args.repeats}; load {machine['load_at_start']:.1f} "
         f"-> {machine['load_at_end']:.1f})")
   print(format_table(rows))
-  out = pathlib.Path(args.out)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  tmp = out.with_suffix(".tmp")
-  tmp.write_text(json.dumps({"machine": machine, "repeats": args.repeats, "rows": rows},
-                            indent=1))
-  os.replace(tmp, out)
+  out = tables.write_json(args.out, {"machine": machine, "repeats": args.repeats, "rows": rows})
   print(f"wrote {out}")
   return 0
 
