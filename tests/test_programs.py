@@ -3,6 +3,7 @@ computes bitwise what the traced program computes, and every failure of the cach
 tracing; `sea-jax train` uses it for its chunk and evaluation."""
 
 import json
+import os
 import pathlib
 from typing import NamedTuple
 
@@ -223,3 +224,23 @@ def test_the_program_cache_is_off_without_the_xla_cache_and_over_several_process
     assert session.program_cache(spec, 256, 0) is None
   finally:
     jax.config.update("jax_compilation_cache_dir", xla)
+
+
+def test_a_directory_keeps_the_most_recently_used_programs(tmp_path, monkeypatch):
+  monkeypatch.setattr(programs, "MAX_FILES", 2)
+  cache = programs.ProgramCache(tmp_path, "toy")
+  shapes = [(2, 2), (3, 3), (4, 4)]
+  paths = []
+  for i, shape in enumerate(shapes[:2]):
+    args = (State(jnp.zeros(shape), jnp.zeros((), jnp.int32)), 0.5)
+    cache.compile("step", _step([]), args)
+    paths.append(cache.path("step", args))
+    os.utime(paths[-1], (1_000_000_000 + i,) * 2)  # written in this order, long ago
+  programs._COMPILED.clear()
+  first = (State(jnp.zeros(shapes[0]), jnp.zeros((), jnp.int32)), 0.5)
+  cache.compile("step", _step([]), first)  # a hit: the first is now the most recently used
+  assert cache.hits == 1
+  third = (State(jnp.zeros(shapes[2]), jnp.zeros((), jnp.int32)), 0.5)
+  cache.compile("step", _step([]), third)
+  kept = set(tmp_path.glob("*" + programs.SUFFIX))
+  assert kept == {paths[0], cache.path("step", third)}  # the second, least recently used, went

@@ -202,18 +202,28 @@ def _load(path: pathlib.Path) -> Optional[tuple[Any, Any]]:
     fmt, name, serialized, out_tree = pickle.loads(data)
     if fmt != FORMAT or name != path.name:
       raise ValueError("another format or file")
-    return jax.export.deserialize(bytearray(serialized)), out_tree
+    exported = jax.export.deserialize(bytearray(serialized))
   except Exception:  # noqa: BLE001 - truncated, corrupt, from another version
     try:
       path.unlink()
     except OSError:
       pass
     return None
+  try:
+    os.utime(path)  # recently used (`MAX_FILES`)
+  except OSError:
+    pass
+  return exported, out_tree
+
+
+MAX_FILES = 200
+"""Programs a directory keeps (the most recently used; every code version writes new ones)."""
 
 
 def _store(path: pathlib.Path, payload: tuple) -> None:
-  """Writes `payload` to `path` atomically (a temporary file renamed); a directory that cannot
-  be written (read-only, full) is left alone."""
+  """Writes `payload` to `path` atomically (a temporary file renamed), then removes the least
+  recently used files beyond `MAX_FILES`; a directory that cannot be written (read-only, full)
+  is left alone."""
   tmp = None
   try:
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -222,6 +232,9 @@ def _store(path: pathlib.Path, payload: tuple) -> None:
       f.write(pickle.dumps(payload))
     os.replace(tmp, path)
     tmp = None
+    files = sorted(path.parent.glob("*" + SUFFIX), key=lambda p: p.stat().st_mtime_ns)
+    for old in files[:max(0, len(files) - MAX_FILES)]:
+      old.unlink()
   except OSError:
     pass
   finally:
