@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from sea_jax.agents import programs
-from sea_jax.app import cli, session
+from sea_jax.app import cli, evaluate, session
 
 
 class State(NamedTuple):  # a pytree node type that jax.export cannot serialize by itself
@@ -183,22 +183,32 @@ def test_a_training_run_started_again_traces_neither_its_chunk_nor_its_evaluatio
   session.forget_setups()
   assert cli.main([*TINY, "--runs-dir", str(tmp_path), "--name", "first"]) == 0
   names = sorted(p.name.split("-")[0] for p in store.glob("*" + programs.SUFFIX))
-  assert names == ["chunk", "evaluate"] and len(exported) == 2
+  assert names == ["chunk", "evaluate", "init"] and len(exported) == 3
 
   programs._COMPILED.clear()  # as a new process would: the files only
   session.forget_setups()
   exported.clear()
   assert cli.main([*TINY, "--runs-dir", str(tmp_path), "--name", "again"]) == 0
-  assert not exported  # both programs came from the files
+  assert not exported  # every program came from the files
   assert _rows(tmp_path / "again") == _rows(tmp_path / "first")  # bitwise the same run
 
-  # Off: traced as before, nothing written, the same numbers.
-  monkeypatch.setenv("SEA_JAX_PROGRAM_CACHE", "off")
-  session.forget_setups()
-  assert cli.main([*TINY, "--runs-dir", str(tmp_path), "--name", "off"]) == 0
-  assert not exported and len(list(store.iterdir())) == 2
-  assert _rows(tmp_path / "off") == _rows(tmp_path / "first")
+  # eval: the learned and the classical controller's evaluation and recorded episode, and the
+  # restore target (init), kept too; the second eval (as a new process) exports nothing and
+  # reports the same.
+  summaries = []
+  for _ in range(2):
+    programs._COMPILED.clear()
+    session.forget_setups()
+    evaluate._classical_controller.cache_clear()
+    exported.clear()
+    assert cli.main(["eval", str(tmp_path / "first"), "--episodes", "8"]) == 0
+    summaries.append(json.loads((tmp_path / "first" / "eval" / "summary.json").read_text()))
+  assert exported == [] and summaries[0] == summaries[1]
+  assert {"learned-evaluate-8", "learned-record-0", "classical-evaluate-8",
+          "classical-record-0"} <= {p.name.rsplit("-", 1)[0] for p in store.iterdir()}
   capsys.readouterr()
+  # (Off, the session traces as before: the rest of the suite runs so; that an exported program
+  # computes bitwise what the traced one does is the first test's.)
 
 
 def test_the_program_cache_is_off_without_the_xla_cache_and_over_several_processes(monkeypatch):
@@ -207,21 +217,21 @@ def test_the_program_cache_is_off_without_the_xla_cache_and_over_several_process
   spec = session.RunSpec(algo="ddpg", env=env_lib.EnvConfig(task="reach"),
                          agent=ddpg.DDPGConfig(), options=dict(session.RUN_OPTIONS))
   monkeypatch.delenv("SEA_JAX_PROGRAM_CACHE")
-  on = session.program_cache(spec, 256, 0)
+  on = session.program_cache(spec, eval_episodes=256, eval_seed=0)
   assert on is not None
   assert str(on.directory) == str(jax.config.jax_compilation_cache_dir).rstrip("/") + "-programs"
-  assert session.program_cache(spec, 256, 0).key == on.key
-  assert session.program_cache(spec, 64, 0).key != on.key  # the evaluation is part of it
+  assert session.program_cache(spec, eval_episodes=256, eval_seed=0).key == on.key
+  assert session.program_cache(spec, eval_episodes=64, eval_seed=0).key != on.key  # the evaluation is part of it
   monkeypatch.setenv("SEA_JAX_PROGRAM_CACHE", "off")
-  assert session.program_cache(spec, 256, 0) is None
+  assert session.program_cache(spec, eval_episodes=256, eval_seed=0) is None
   monkeypatch.delenv("SEA_JAX_PROGRAM_CACHE")
   with monkeypatch.context() as m:
     m.setattr(jax, "process_count", lambda: 2)
-    assert session.program_cache(spec, 256, 0) is None
+    assert session.program_cache(spec, eval_episodes=256, eval_seed=0) is None
   xla = jax.config.jax_compilation_cache_dir
   jax.config.update("jax_compilation_cache_dir", None)  # read by program_cache only
   try:
-    assert session.program_cache(spec, 256, 0) is None
+    assert session.program_cache(spec, eval_episodes=256, eval_seed=0) is None
   finally:
     jax.config.update("jax_compilation_cache_dir", xla)
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import os
 import pathlib
 from typing import Any, Callable, Optional
@@ -24,6 +25,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from sea_jax.agents import population
+from sea_jax.agents import programs as programs_lib
 from sea_jax.app import runs
 from sea_jax.app import session
 
@@ -113,31 +115,39 @@ class _Controller:
   params: Any = None
   programs: dict[Any, Callable[[Any], Any]] = dataclasses.field(default_factory=dict, repr=False)
   key: str = ""
+  disk: Callable[[], Any] = lambda: None
+  """`disk()`: where its programs are kept between processes (an `agents.programs.ProgramCache`
+  whose key describes the controller's env and policy), or None."""
 
   def _program(self, name: str, arg: int, build: Callable[[], Callable[[Any], Any]]):
     return session.kept_program(self.programs, (self.key, name, arg), build)
 
+  def _run(self, name: str, arg: int, fn: Callable[[Any], Any]):
+    """`fn(self.params)`, compiled once per `(name, arg)`: in this process through `programs`,
+    between processes through `disk()`."""
+    return self._program(name, arg, lambda: programs_lib.compile_program(
+        f"{self.key}-{name}-{arg}", fn, (self.params,), cache=self.disk()))(self.params)
+
   def evaluate(self, episodes: int):
     """TASK_SPEC's evaluation on `episodes` episodes (`evaluation.evaluate`), compiled."""
-    import jax
     from sea_jax.envs import evaluation
     env, policy = self.env, self.policy
-    return self._program("evaluate", episodes, lambda: jax.jit(
-        lambda p: evaluation.evaluate(env(p), policy(p), num_episodes=episodes)))(self.params)
+    return self._run("evaluate", episodes,
+                     lambda p: evaluation.evaluate(env(p), policy(p), num_episodes=episodes))
 
   def record(self, episode: int) -> dict[str, np.ndarray]:
     """One evaluation episode (`evaluation.record_episode`), as numpy arrays."""
-    import jax
     from sea_jax.envs import evaluation
     env, policy = self.env, self.policy
-    record = self._program("record", episode, lambda: jax.jit(
-        lambda p: evaluation.record_episode(env(p), policy(p), episode=episode)))(self.params)
+    record = self._run("record", episode,
+                       lambda p: evaluation.record_episode(env(p), policy(p), episode=episode))
     return {k: np.asarray(v) for k, v in record.items()}
 
 
 def _learned(loaded: LoadedPolicy, label: str) -> _Controller:
   return _Controller(label, loaded.setup.policy_env, loaded.setup.policy_fn, loaded.params,
-                     loaded.setup.programs, "learned")
+                     loaded.setup.programs, "learned",
+                     disk=lambda: session.program_cache(loaded.spec, command="eval"))
 
 
 def _classical(spec: session.RunSpec) -> _Controller:
@@ -154,8 +164,14 @@ def _classical_controller(config) -> _Controller:
   from sea_jax.envs import evaluation
   env = session.make_env(config)
   fn = evaluation.state_policy(baselines.make_classical_policy(env))
+
+  def disk():
+    directory = session.programs_directory()
+    return None if directory is None else programs_lib.ProgramCache(
+        directory, json.dumps({"classical": runs.to_jsonable(config)}, sort_keys=True))
+
   return _Controller("classical (PD + gravity compensation)", lambda p: env, lambda p: fn,
-                     key="classical")
+                     key="classical", disk=disk)
 
 
 def _nominal(setup: session.Setup) -> Optional[_Controller]:
@@ -164,7 +180,8 @@ def _nominal(setup: session.Setup) -> Optional[_Controller]:
   if nominal is None:
     return None
   label, env, fn = nominal
-  return _Controller(label, lambda p: env, lambda p: fn, programs=setup.programs, key="nominal")
+  return _Controller(label, lambda p: env, lambda p: fn, programs=setup.programs, key="nominal",
+                     disk=lambda: session.program_cache(setup.spec, command="eval"))
 
 
 def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,

@@ -21,7 +21,8 @@ Public API:
   `eval_schedule(spec)`: episodes and seed of the evaluations during training.
   `TrainSession(...).run() -> exit code`.
   `setup_compilation_cache()`: XLA's persistent compilation cache for the commands;
-    `program_cache(spec, ...)`: a training run's exported programs (no tracing when warm).
+    `programs_directory()`, `program_cache(spec, ...)`: the commands' exported programs (no
+    tracing when warm).
 """
 
 from __future__ import annotations
@@ -276,31 +277,36 @@ def _setup_key(spec: RunSpec) -> str:
                     sort_keys=True, default=str)
 
 
-def program_cache(spec: RunSpec, eval_episodes: int, eval_seed: int
-                  ) -> Optional[programs_lib.ProgramCache]:
-  """Where a training run keeps its chunk and evaluation as exported programs
-  (`agents.programs.ProgramCache`), so that a warm start, a `--resume` or the same config again
-  traces neither: `$SEA_JAX_PROGRAM_CACHE`, or beside XLA's persistent cache
-  (`~/.cache/sea_jax/xla-programs`). None (trace as usual) where XLA's cache is off, where
-  `SEA_JAX_PROGRAM_CACHE` is `off`, and for runs over several processes (each process must
-  compile the same program, and `jax.export` is a single-process tool).
-
-  Its key is the setup's (`make_setup`: algorithm, env and agent configs, population, devices)
-  with the content of any file the agent reads and the evaluation's episodes and seed."""
+def programs_directory() -> Optional[str]:
+  """Where the commands keep their exported programs (`agents.programs.ProgramCache`):
+  `$SEA_JAX_PROGRAM_CACHE`, or beside XLA's persistent cache (`~/.cache/sea_jax/xla-programs`).
+  None (trace as usual) where XLA's cache is off, where `SEA_JAX_PROGRAM_CACHE` is `off`, and
+  for runs over several processes (each process must compile the same program, and
+  `jax.export` is a single-process tool)."""
   import jax
 
   setting = (os.environ.get("SEA_JAX_PROGRAM_CACHE") or "").strip()
   xla = jax.config.jax_compilation_cache_dir
   if not xla or setting.lower() in ("0", "off", "none", "false") or jax.process_count() > 1:
     return None
-  directory = setting or f"{str(xla).rstrip(os.sep)}-programs"
+  return setting or f"{str(xla).rstrip(os.sep)}-programs"
+
+
+def program_cache(spec: RunSpec, **extra: Any) -> Optional[programs_lib.ProgramCache]:
+  """The exported programs of a run's setup (`programs_directory`; None where off), so that a
+  warm start, a `--resume`, an `eval` or the same config again traces none of them. Its key is
+  the setup's (`make_setup`: algorithm, env and agent configs, population, devices) with the
+  content of any file the agent reads and `extra` (e.g. the evaluation's episodes and seed)."""
+  directory = programs_directory()
+  if directory is None:
+    return None
   files = []
   for value in dataclasses.asdict(spec.agent).values():
     if isinstance(value, (str, os.PathLike)) and os.path.isfile(value):
       with open(value, "rb") as f:
         files.append(hashlib.sha256(f.read()).hexdigest())
-  key = json.dumps({"setup": _setup_key(spec), "files": files, "eval_episodes": eval_episodes,
-                    "eval_seed": eval_seed}, sort_keys=True)
+  key = json.dumps({"setup": _setup_key(spec), "files": files, **extra}, sort_keys=True,
+                   default=str)
   return programs_lib.ProgramCache(directory, key)
 
 
@@ -350,15 +356,19 @@ def make_setup(spec: RunSpec) -> Setup:
 
 def initial_state(setup: Setup) -> Any:
   """`trainer.init` from the agent's seed with strong dtypes throughout (a restored checkpoint
-  has none, and the compiled chunk must be one program for both)."""
+  has none, and the compiled chunk must be one program for both); compiled once per setup, and
+  kept as an exported program between processes (`program_cache`)."""
   import jax
   import numpy as np
   from sea_jax.agents import parallel
 
   rng = np.asarray(jax.random.PRNGKey(setup.spec.agent.seed))
-  init = setup.program("init", lambda: jax.jit(
-      lambda r: parallel.strip_weak_types(setup.trainer.init(r))))
-  return init(rng)
+
+  def build():  # kept between processes too (`program_cache`): the restore target of eval
+    return programs_lib.compile_program(
+        "init", lambda r: parallel.strip_weak_types(setup.trainer.init(r)), (rng,),
+        cache=program_cache(setup.spec))
+  return setup.program("init", build)(rng)
 
 
 def restore_state(setup: Setup, run_dir: os.PathLike | str, chunk: Optional[int] = None,
@@ -636,7 +646,8 @@ class TrainSession:
         state, last = loop.run_chunks(setup.trainer, progress_fn=None, start=t_start,
                                       hooks=hooks, state=state, first_chunk=chunk,
                                       evaluate_fn=evaluate_fn, eval_at_start=False,
-                                      programs=program_cache(spec, episodes, seed))
+                                      programs=program_cache(spec, eval_episodes=episodes,
+                                                             eval_seed=seed))
     except KeyboardInterrupt:  # a second Ctrl-C: no checkpoint of the running chunk
       reporter.close()
       self.aborted = True
