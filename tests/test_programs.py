@@ -1,6 +1,7 @@
 """Exported programs kept between processes (`sea_jax.agents.programs`): a hit does not trace,
 computes bitwise what the traced program computes, and every failure of the cache falls back to
-tracing; `sea-jax train` uses it for its chunk and evaluation."""
+tracing; `sea-jax train` uses it for its chunk, evaluation and initial state, `sea-jax eval`
+for its controllers' evaluations and recorded episodes."""
 
 import json
 import os
