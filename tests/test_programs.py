@@ -202,8 +202,8 @@ def test_a_training_run_started_again_traces_neither_its_chunk_nor_its_evaluatio
     session.forget_setups()
     evaluate._classical_controller.cache_clear()
     exported.clear()
-    assert cli.main(["eval", str(tmp_path / "first"), "--episodes", "8"]) == 0
-    summaries.append(json.loads((tmp_path / "first" / "eval" / "summary.json").read_text()))
+    # `eval`'s computation without its plots (tests/test_cli.py runs the command itself).
+    summaries.append(evaluate.evaluate_run(tmp_path / "first", episodes=8).summary)
   assert exported == [] and summaries[0] == summaries[1]
   assert {"learned-evaluate-8", "learned-record-0", "classical-evaluate-8",
           "classical-record-0"} <= {p.name.rsplit("-", 1)[0] for p in store.iterdir()}
