@@ -134,7 +134,9 @@ class ProgramCache:
 
   def path(self, name: str, args: Sequence[Any]) -> pathlib.Path:
     """The file of program `name` on inputs like `args`."""
-    leaves, tree = jax.tree.flatten(tuple(args))
+    return self._path(name, *jax.tree.flatten(tuple(args)))
+
+  def _path(self, name: str, leaves: Sequence[Any], tree: Any) -> pathlib.Path:
     h = hashlib.sha256()
     for part in (code_fingerprint(), self.key, name, _inputs(leaves, tree), _settings(),
                  _devices()):
@@ -150,8 +152,9 @@ class ProgramCache:
     args = tuple(args)
     leaves, tree = jax.tree.flatten(args)
     donate = _donated(args, donate_argnums)
+    loaded = None
     try:
-      path = self.path(name, args)
+      path = self._path(name, leaves, tree)
       key = (str(path), donate)
       if key in _COMPILED:  # compiled earlier in this process
         _COMPILED.move_to_end(key)
@@ -169,6 +172,8 @@ class ProgramCache:
     except Exception as e:  # noqa: BLE001 - a program jax.export cannot take, ...
       self.failures += 1
       self.last_error = e
+      if loaded is not None:  # a file that does not compile: not read again
+        _remove(path)
       return compile_program(name, fn, args, donate_argnums)
     if serialized is None:
       self.hits += 1
@@ -204,16 +209,20 @@ def _load(path: pathlib.Path) -> Optional[tuple[Any, Any]]:
       raise ValueError("another format or file")
     exported = jax.export.deserialize(bytearray(serialized))
   except Exception:  # noqa: BLE001 - truncated, corrupt, from another version
-    try:
-      path.unlink()
-    except OSError:
-      pass
+    _remove(path)
     return None
   try:
     os.utime(path)  # recently used (`MAX_FILES`)
   except OSError:
     pass
   return exported, out_tree
+
+
+def _remove(path: pathlib.Path) -> None:
+  try:
+    path.unlink()
+  except OSError:
+    pass
 
 
 MAX_FILES = 200
@@ -239,10 +248,7 @@ def _store(path: pathlib.Path, payload: tuple) -> None:
     pass
   finally:
     if tmp is not None:
-      try:
-        os.unlink(tmp)
-      except OSError:
-        pass
+      _remove(pathlib.Path(tmp))
 
 
 def compile_program(name: str, fn: Callable[..., Any], args: Sequence[Any],

@@ -260,21 +260,30 @@ SETUP_CACHE_SIZE = 4
 _SETUPS: "collections.OrderedDict[str, Setup]" = collections.OrderedDict()
 
 
+def _agent_files(spec: RunSpec) -> list[str]:
+  """The files the agent's config names (a demonstration)."""
+  return [value for value in dataclasses.asdict(spec.agent).values()
+          if isinstance(value, (str, os.PathLike)) and os.path.isfile(value)]
+
+
 def _setup_key(spec: RunSpec) -> str:
   """What a setup is built from: the algorithm, the env's and agent's configs, the population's
   size, the devices, and the size and time of a file the agent reads (a demonstration)."""
   import jax
 
   files = []
-  for value in dataclasses.asdict(spec.agent).values():
-    if isinstance(value, (str, os.PathLike)) and os.path.isfile(value):
-      st = os.stat(value)
-      files.append([os.path.abspath(value), st.st_size, st.st_mtime_ns])
+  for path in _agent_files(spec):
+    st = os.stat(path)
+    files.append([os.path.abspath(path), st.st_size, st.st_mtime_ns])
   return json.dumps({"algo": spec.algo, "env": runs.to_jsonable(spec.env),
                      "agent": runs.to_jsonable(spec.agent), "seeds": spec.options.get("seeds"),
                      "sweep": spec.options.get("sweep"),
                      "devices": [str(d) for d in jax.devices()], "files": files},
                     sort_keys=True, default=str)
+
+
+_OFF = ("0", "off", "none", "false")
+"""Values of `SEA_JAX_CACHE_DIR` and `SEA_JAX_PROGRAM_CACHE` that turn the cache off."""
 
 
 def programs_directory() -> Optional[str]:
@@ -287,7 +296,7 @@ def programs_directory() -> Optional[str]:
 
   setting = (os.environ.get("SEA_JAX_PROGRAM_CACHE") or "").strip()
   xla = jax.config.jax_compilation_cache_dir
-  if not xla or setting.lower() in ("0", "off", "none", "false") or jax.process_count() > 1:
+  if not xla or setting.lower() in _OFF or jax.process_count() > 1:
     return None
   return setting or f"{str(xla).rstrip(os.sep)}-programs"
 
@@ -300,11 +309,8 @@ def program_cache(spec: RunSpec, **extra: Any) -> Optional[programs_lib.ProgramC
   directory = programs_directory()
   if directory is None:
     return None
-  files = []
-  for value in dataclasses.asdict(spec.agent).values():
-    if isinstance(value, (str, os.PathLike)) and os.path.isfile(value):
-      with open(value, "rb") as f:
-        files.append(hashlib.sha256(f.read()).hexdigest())
+  files = [hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
+           for path in _agent_files(spec)]
   key = json.dumps({"setup": _setup_key(spec), "files": files, **extra}, sort_keys=True,
                    default=str)
   return programs_lib.ProgramCache(directory, key)
@@ -407,7 +413,7 @@ def setup_compilation_cache() -> None:
   if cache is None:
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     cache = os.path.join(base, "sea_jax", "xla")
-  if cache.strip().lower() in ("", "0", "off", "none", "false"):
+  if cache.strip().lower() in ("", *_OFF):
     return
   try:
     os.makedirs(cache, exist_ok=True)
