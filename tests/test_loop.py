@@ -63,6 +63,32 @@ def test_default_schedule_is_the_agents_train():
   assert metrics["compile/chunk_s"] > 0 and metrics["compile/eval_s"] > 0
 
 
+def test_the_evaluation_is_lowered_while_the_chunk_compiles(monkeypatch):
+  """The chunk's XLA compile runs while the evaluation is traced and lowered, then both compile
+  side by side: the chunk's compile here waits until the evaluation has been lowered, which a
+  loop that compiled the chunk before lowering the evaluation would never see (10 s, then
+  fail)."""
+  lower = loop.programs_lib.lower_program
+  evaluation_lowered = threading.Event()
+  seen = []
+
+  def recording(name, fn, args, donate_argnums=(), cache=None):
+    finish = lower(name, fn, args, donate_argnums, cache)
+    if name == "evaluate":
+      evaluation_lowered.set()
+      return finish
+
+    def finish_chunk():
+      seen.append(evaluation_lowered.wait(10))
+      return finish()
+    return finish_chunk
+
+  monkeypatch.setattr(loop.programs_lib, "lower_program", recording)
+  state, metrics = loop.run_chunks(toy_trainer(ToyConfig(num_timesteps=20)))
+  assert seen == [True] and int(state["steps"]) == 20
+  assert metrics["eval/episode_success"] == 0.5 and metrics["compile/eval_s"] > 0
+
+
 def test_stops_after_the_first_evaluation_that_solves():
   steps = []
   state, metrics = loop.run_chunks(

@@ -157,6 +157,61 @@ def test_an_unwritable_directory_or_an_unexportable_program_only_costs_the_cache
   np.testing.assert_array_equal(np.asarray(fn(jnp.ones(3))), [2.0, 2.0, 2.0])
 
 
+def test_programs_lowered_one_after_the_other_compile_side_by_side(tmp_path):
+  """`lower_program` traces now and leaves XLA's compile to `finish()`, which another thread may
+  run while this one lowers the next program; with or without a cache, the programs compute what
+  `jax.jit` does, and the cache counts (and writes) a program once it has compiled."""
+  import threading
+
+  expected = jax.jit(_step([]))(_state(), 0.5)
+  for cache in (None, programs.ProgramCache(tmp_path, "toy")):
+    programs._COMPILED.clear()
+    traced = []
+    finish_a = programs.lower_program("a", _step(traced), (_state(), 0.5), cache=cache)
+    assert traced  # traced in this thread, before finish()
+    if cache is not None:  # not counted, not written before its compile
+      assert cache.misses == 0 and not list(tmp_path.glob("*" + programs.SUFFIX))
+    finish_b = programs.lower_program("b", _step(traced), (_state(), 0.25), cache=cache)
+    out = {}
+    threads = [threading.Thread(target=lambda k=k, f=f: out.__setitem__(k, f()))
+               for k, f in (("a", finish_a), ("b", finish_b))]
+    for t in threads:
+      t.start()
+    for t in threads:
+      t.join()
+    _assert_same(out["a"](_state(), 0.5), expected)
+    _assert_same(out["b"](_state(), 0.25), jax.jit(_step([]))(_state(), 0.25))
+    if cache is not None:
+      assert (cache.hits, cache.misses, cache.failures) == (0, 2, 0)
+      assert len(list(tmp_path.glob("*" + programs.SUFFIX))) == 2
+
+
+def test_lowering_takes_turns_across_threads(monkeypatch):
+  """Two threads lowering at once trace one after the other (`programs._TRACING`): tracing two
+  of this package's programs side by side gave one the other's inputs."""
+  import threading
+  import time
+
+  inside, overlaps = [0], []
+
+  def slow(x):  # a new function each time: JAX traces each (its trace cache is per function)
+    inside[0] += 1
+    overlaps.append(inside[0])
+    time.sleep(0.05)  # a long trace: the other threads would enter here without the lock
+    inside[0] -= 1
+    return x + 1
+
+  finished = []
+  threads = [threading.Thread(target=lambda: finished.append(programs.lower_program(
+      "slow", lambda x: slow(x), (jnp.ones(3),))())) for _ in range(3)]
+  for t in threads:
+    t.start()
+  for t in threads:
+    t.join()
+  assert overlaps == [1, 1, 1] and len(finished) == 3
+  np.testing.assert_array_equal(np.asarray(finished[0](jnp.ones(3))), [2.0, 2.0, 2.0])
+
+
 # ------------------------------------------------------------------------------- the session
 
 TINY = ["train", "--algo", "ddpg", "--task", "reach", "--env.backend", "fused",

@@ -305,10 +305,11 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
   checkpoints, its metrics log and Ctrl-C through `hooks`; `benchmarks/time_to_solve.py` its
   timed evaluations.
 
-  The chunk is compiled first; the evaluation compiles in a background thread while the first
-  chunks run (waited for when first needed). Every wait of the host (compilations, chunks,
-  evaluations) is in short sleeps (`wait_ready`), so a `KeyboardInterrupt` from a signal handler
-  leaves the loop within `POLL_S` even while a compiled chunk runs.
+  The chunk and the evaluation are traced and lowered one after the other, each then compiled
+  by XLA in a background thread, side by side (the evaluation is waited for when first
+  needed). Every wait of the host (compilations, chunks, evaluations) is in short sleeps
+  (`wait_ready`), so a `KeyboardInterrupt` from a signal handler leaves the loop within
+  `POLL_S` even while a compiled chunk runs.
 
   Args:
     trainer: any agent's `Trainer`.
@@ -343,19 +344,18 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
     rng = np.asarray(jax.random.PRNGKey(config.seed) if rng is None else rng)  # same everywhere
     state = jax.jit(trainer.init)(rng)
   phase("compile")
-  t0 = time.monotonic()
-  chunk = _Background(lambda: programs_lib.compile_program(
-      "chunk", trainer.chunk, (state,), donate_argnums=(0,), cache=programs)).result()
-  compiled = {"compile/chunk_s": time.monotonic() - t0}
   example_params = trainer.policy_params(state)  # host copies: `state` is donated to the chunk
-
-  def compile_eval():
-    t0 = time.monotonic()
-    fn = programs_lib.compile_program("evaluate", evaluate_fn or trainer.evaluate_params,
-                                      (example_params,), cache=programs)
-    return fn, time.monotonic() - t0
-
-  eval_compile = _Background(compile_eval)
+  # The chunk's XLA compile (most of a cold compile) runs in a thread while this one traces and
+  # lowers the evaluation; then both compile side by side on the cores.
+  t0 = time.monotonic()
+  chunk_compile = _Background(programs_lib.lower_program(
+      "chunk", trainer.chunk, (state,), donate_argnums=(0,), cache=programs))
+  t_eval = time.monotonic()
+  finish_eval = programs_lib.lower_program(
+      "evaluate", evaluate_fn or trainer.evaluate_params, (example_params,), cache=programs)
+  eval_compile = _Background(lambda: (finish_eval(), time.monotonic() - t_eval))
+  chunk = chunk_compile.result()
+  compiled = {"compile/chunk_s": time.monotonic() - t0}
   evaluate = None
 
   def host(tree):

@@ -31,6 +31,7 @@ import pathlib
 import pickle
 import sys
 import tempfile
+import threading
 from typing import Any, Callable, Optional, Sequence
 
 import jax
@@ -149,38 +150,62 @@ class ProgramCache:
               donate_argnums: Sequence[int] = ()) -> Callable[..., Any]:
     """`fn` compiled for `args` (called like `fn`, on arguments like `args`), from this cache's
     file of it where there is one."""
+    return self.lower(name, fn, args, donate_argnums)()
+
+  def lower(self, name: str, fn: Callable[..., Any], args: Sequence[Any],
+            donate_argnums: Sequence[int] = ()) -> Callable[[], Callable[..., Any]]:
+    """`compile`'s Python part (looking up, tracing and exporting, or reading the file, and
+    lowering), in the calling thread; returns `finish()`, XLA's compile (see `lower_program`)."""
     args = tuple(args)
     leaves, tree = jax.tree.flatten(args)
     donate = _donated(args, donate_argnums)
-    loaded = None
+    loaded = path = None
     try:
-      path = self._path(name, leaves, tree)
-      key = (str(path), donate)
-      if key in _COMPILED:  # compiled earlier in this process
-        _COMPILED.move_to_end(key)
-        self.hits += 1
-        return _COMPILED[key]
-      loaded = _load(path)
-      if loaded is not None:
-        (exported, out_tree), serialized = loaded, None
-      else:
-        out_trees: list = []
-        exported = jax.export.export(jax.jit(_flat(fn, tree, out_trees),
-                                             donate_argnums=donate))(*leaves)
-        serialized, out_tree = exported.serialize(), out_trees[-1]
-      compiled = jax.jit(exported.call, donate_argnums=donate).lower(*leaves).compile()
+      with _TRACING:
+        path = self._path(name, leaves, tree)
+        key = (str(path), donate)
+        if key in _COMPILED:  # compiled earlier in this process
+          _COMPILED.move_to_end(key)
+          self.hits += 1
+          done = _COMPILED[key]
+          return lambda: done
+        loaded = _load(path)
+        if loaded is not None:
+          (exported, out_tree), serialized = loaded, None
+        else:
+          out_trees: list = []
+          exported = jax.export.export(jax.jit(_flat(fn, tree, out_trees),
+                                               donate_argnums=donate))(*leaves)
+          serialized, out_tree = exported.serialize(), out_trees[-1]
+        lowered = jax.jit(exported.call, donate_argnums=donate).lower(*leaves)
     except Exception as e:  # noqa: BLE001 - a program jax.export cannot take, ...
-      self.failures += 1
-      self.last_error = e
-      if loaded is not None:  # a file that does not compile: not read again
-        _remove(path)
-      return compile_program(name, fn, args, donate_argnums)
-    if serialized is None:
-      self.hits += 1
-    else:  # written once it has compiled
-      _store(path, (FORMAT, path.name, serialized, out_tree))
-      self.misses += 1
-    return _keep(key, _on_leaves(compiled, out_tree))
+      return self._fallback(e, loaded, path, lambda: lower_program(name, fn, args,
+                                                                   donate_argnums))
+
+    def finish() -> Callable[..., Any]:
+      try:
+        compiled = lowered.compile()
+      except Exception as e:  # noqa: BLE001 - a failure compiling the exported form
+        return self._fallback(e, loaded, path, lambda: lower_program(name, fn, args,
+                                                                     donate_argnums))()
+      if serialized is None:
+        self.hits += 1
+      else:  # written once it has compiled
+        _store(path, (FORMAT, path.name, serialized, out_tree))
+        self.misses += 1
+      return _keep(key, _on_leaves(compiled, out_tree))
+
+    return finish
+
+  def _fallback(self, error: BaseException, loaded: Any, path: Optional[pathlib.Path],
+                lower: Callable[[], Any]) -> Any:
+    """Counts the failure and lowers the program without the cache; a file that was read but
+    does not compile is removed (not read again)."""
+    self.failures += 1
+    self.last_error = error
+    if loaded is not None and path is not None:
+      _remove(path)
+    return lower()
 
 
 KEEP_COMPILED = 16
@@ -251,12 +276,30 @@ def _store(path: pathlib.Path, payload: tuple) -> None:
       _remove(pathlib.Path(tmp))
 
 
+_TRACING = threading.RLock()
+"""Held while `lower_program` traces and lowers: JAX's tracing is not safe in two threads at
+once (two programs traced side by side, the chunk and the evaluation, got each other's hoisted
+constants: "Computation compiled for 181 inputs but called with 112"), XLA's compiles are."""
+
+
+def lower_program(name: str, fn: Callable[..., Any], args: Sequence[Any],
+                  donate_argnums: Sequence[int] = (),
+                  cache: Optional[ProgramCache] = None) -> Callable[[], Callable[..., Any]]:
+  """The Python part of `compile_program` (tracing and lowering, through `cache` where given),
+  done now in the calling thread; returns `finish()`, which runs XLA's compile and returns the
+  compiled program. `finish` may run in another thread (XLA compiles without the GIL) while
+  this thread lowers the next program: two programs then compile side by side."""
+  if cache is not None:
+    return cache.lower(name, fn, args, donate_argnums)
+  del name
+  with _TRACING:
+    lowered = jax.jit(fn, donate_argnums=tuple(donate_argnums)).lower(*args)
+  return lowered.compile
+
+
 def compile_program(name: str, fn: Callable[..., Any], args: Sequence[Any],
                     donate_argnums: Sequence[int] = (),
                     cache: Optional[ProgramCache] = None) -> Callable[..., Any]:
   """`fn` compiled ahead of time for `args`: through `cache` where given, otherwise
   `jax.jit(fn, donate_argnums=...).lower(*args).compile()`."""
-  if cache is not None:
-    return cache.compile(name, fn, args, donate_argnums)
-  del name
-  return jax.jit(fn, donate_argnums=tuple(donate_argnums)).lower(*args).compile()
+  return lower_program(name, fn, args, donate_argnums, cache)()
