@@ -32,8 +32,7 @@ timed part, and both results are in the JSON (`mjx_check`).
 Every learner runs the library's one host loop, `sea_jax.agents.loop.run_chunks`, on its
 module's `make_trainer(config, env)` functions: `init`, then the training chunk compiled ahead of
 time (its compile time is a column of the table), then chunks, with TASK_SPEC's evaluation
-(`loop.task_spec_evaluation` on the task's full-length env, compiled in a thread while the first
-chunks train) whenever `--eval-interval` seconds of training have passed since the last one
+(`loop.task_spec_evaluation` on the task's full-length env, compiled by XLA beside the chunk) whenever `--eval-interval` seconds of training have passed since the last one
 (the loop's hooks). Evaluations count in the time, like everything else. The run
 stops at the first solving evaluation or at the cap (an evaluation that starts before the cap
 is finished and counted only if it ends before the cap). `ppo_brax` (not in the default set)
@@ -293,7 +292,7 @@ def timed_training(curve: "Curve", args: argparse.Namespace, module, config, tra
             env_config=_jsonable(dataclasses.asdict(train_env.config)))
   trainer = module.make_trainer(config, train_env)
   # The one host loop (sea_jax.agents.loop.run_chunks): it compiles the chunk ahead of time (a
-  # column of the table) and the evaluation in a thread while the first chunks train; the hooks
+  # column of the table) and the evaluation beside it, in a thread; the hooks
   # below make its evaluations timed (every --eval-interval s of training) and stop it at the
   # first solving evaluation or at the cap.
   evaluate_fn = loop.task_spec_evaluation(task_env, trainer.make_policy,

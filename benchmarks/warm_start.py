@@ -11,8 +11,7 @@ chunk) with caches of its own in a temporary directory, in this order:
   programs, warm  both warm: no tracing, no lowering of the training code, XLA's cache answers.
 
 The table gives the chunk's and the evaluation's compile (`time/compile_s` and
-`time/eval_compile_s` of `metrics.jsonl`; the evaluation compiles in a thread while the first
-chunk runs) and the whole process's wall time, per agent and task.
+`time/eval_compile_s` of `metrics.jsonl`; XLA compiles the two side by side, in threads) and the whole process's wall time, per agent and task.
 
     python benchmarks/warm_start.py --runs ppo:reach ddpg:seed:torque --repeats 3
 """
