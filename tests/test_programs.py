@@ -212,6 +212,26 @@ def test_lowering_takes_turns_across_threads(monkeypatch):
   np.testing.assert_array_equal(np.asarray(finished[0](jnp.ones(3))), [2.0, 2.0, 2.0])
 
 
+def test_an_eval_controller_compiles_what_it_prepared_once(monkeypatch):
+  """`sea-jax eval` lowers every controller's programs first (`_Controller.prepare`), their XLA
+  compiles then run side by side in threads; running a program waits for the compile that was
+  started, and a second run neither lowers nor compiles."""
+  lower = programs.lower_program
+  lowered = []
+  monkeypatch.setattr(programs, "lower_program",
+                      lambda name, *a, **k: lowered.append(name) or lower(name, *a, **k))
+  controller = evaluate._Controller("toy", env=None, policy=None, params=jnp.ones(3), key="toy")
+  controller._start("double", 1, lambda p: p * 2)
+  assert lowered == ["toy-double-1"] and ("toy", "double", 1) in controller.compiling
+  # The started program runs (a function given now is not lowered again).
+  run = lambda: np.asarray(controller._run("double", 1, lambda p: p * 3))
+  np.testing.assert_array_equal(run(), [2.0] * 3)
+  assert lowered == ["toy-double-1"] and not controller.compiling
+  np.testing.assert_array_equal(run(), [2.0] * 3)
+  controller._start("double", 1, lambda p: p * 3)  # compiled already: nothing to start
+  assert lowered == ["toy-double-1"] and not controller.compiling
+
+
 # ------------------------------------------------------------------------------- the session
 
 TINY = ["train", "--algo", "ddpg", "--task", "reach", "--env.backend", "fused",

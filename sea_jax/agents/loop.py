@@ -256,7 +256,7 @@ def wait_ready(tree: Any) -> Any:
   return tree
 
 
-class _Background:
+class Background:
   """`fn()` in a daemon thread (XLA compiles without the GIL); `result()` waits for it in short
   sleeps, so that a Ctrl-C is handled while it waits, and re-raises its exception. A daemon
   thread does not hold up the exit of a process that gives up on it."""
@@ -348,12 +348,12 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
   # The chunk's XLA compile (most of a cold compile) runs in a thread while this one traces and
   # lowers the evaluation; then both compile side by side on the cores.
   t0 = time.monotonic()
-  chunk_compile = _Background(programs_lib.lower_program(
+  chunk_compile = Background(programs_lib.lower_program(
       "chunk", trainer.chunk, (state,), donate_argnums=(0,), cache=programs))
   t_eval = time.monotonic()
   finish_eval = programs_lib.lower_program(
       "evaluate", evaluate_fn or trainer.evaluate_params, (example_params,), cache=programs)
-  eval_compile = _Background(lambda: (finish_eval(), time.monotonic() - t_eval))
+  eval_compile = Background(lambda: (finish_eval(), time.monotonic() - t_eval))
   chunk = chunk_compile.result()
   compiled = {"compile/chunk_s": time.monotonic() - t0}
   evaluate = None

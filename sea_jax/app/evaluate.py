@@ -24,6 +24,7 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
+from sea_jax.agents import loop
 from sea_jax.agents import population
 from sea_jax.agents import programs as programs_lib
 from sea_jax.app import runs
@@ -118,29 +119,50 @@ class _Controller:
   disk: Callable[[], Any] = lambda: None
   """`disk()`: where its programs are kept between processes (an `agents.programs.ProgramCache`
   whose key describes the controller's env and policy), or None."""
+  compiling: dict[Any, loop.Background] = dataclasses.field(default_factory=dict, repr=False)
+  """Programs lowered by `prepare` whose XLA compile runs in a thread, until first run."""
 
   def _program(self, name: str, arg: int, build: Callable[[], Callable[[Any], Any]]):
     return session.kept_program(self.programs, (self.key, name, arg), build)
 
+  def _start(self, name: str, arg: int, fn: Callable[[Any], Any]) -> None:
+    """Lowers `fn` now (unless compiled or started already) and starts its XLA compile in a
+    thread."""
+    key = (self.key, name, arg)
+    if key not in self.programs and key not in self.compiling:
+      self.compiling[key] = loop.Background(programs_lib.lower_program(
+          f"{self.key}-{name}-{arg}", fn, (self.params,), cache=self.disk()))
+
   def _run(self, name: str, arg: int, fn: Callable[[Any], Any]):
     """`fn(self.params)`, compiled once per `(name, arg)`: in this process through `programs`,
     between processes through `disk()`."""
-    return self._program(name, arg, lambda: programs_lib.compile_program(
-        f"{self.key}-{name}-{arg}", fn, (self.params,), cache=self.disk()))(self.params)
+    self._start(name, arg, fn)
+    key = (self.key, name, arg)
+    return self._program(name, arg, lambda: self.compiling.pop(key).result())(self.params)
+
+  def _evaluate_fn(self, episodes: int) -> Callable[[Any], Any]:
+    from sea_jax.envs import evaluation
+    env, policy = self.env, self.policy
+    return lambda p: evaluation.evaluate(env(p), policy(p), num_episodes=episodes)
+
+  def _record_fn(self, episode: int) -> Callable[[Any], Any]:
+    from sea_jax.envs import evaluation
+    env, policy = self.env, self.policy
+    return lambda p: evaluation.record_episode(env(p), policy(p), episode=episode)
+
+  def prepare(self, episodes: int, episode: int) -> None:
+    """Lowers `evaluate(episodes)`'s and `record(episode)`'s programs and starts their XLA
+    compiles in threads, so that the programs of several controllers compile side by side."""
+    self._start("evaluate", episodes, self._evaluate_fn(episodes))
+    self._start("record", episode, self._record_fn(episode))
 
   def evaluate(self, episodes: int):
     """TASK_SPEC's evaluation on `episodes` episodes (`evaluation.evaluate`), compiled."""
-    from sea_jax.envs import evaluation
-    env, policy = self.env, self.policy
-    return self._run("evaluate", episodes,
-                     lambda p: evaluation.evaluate(env(p), policy(p), num_episodes=episodes))
+    return self._run("evaluate", episodes, self._evaluate_fn(episodes))
 
   def record(self, episode: int) -> dict[str, np.ndarray]:
     """One evaluation episode (`evaluation.record_episode`), as numpy arrays."""
-    from sea_jax.envs import evaluation
-    env, policy = self.env, self.policy
-    record = self._run("record", episode,
-                       lambda p: evaluation.record_episode(env(p), policy(p), episode=episode))
+    record = self._run("record", episode, self._record_fn(episode))
     return {k: np.asarray(v) for k, v in record.items()}
 
 
@@ -217,6 +239,8 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
                          "members": len(loaded.setup.members)}
     if chosen.hyperparams:  # a sweep: the member's own settings
       summary["member"]["hyperparams"] = dict(chosen.hyperparams)
+  for controller in columns.values():  # every program lowered, their compiles side by side
+    controller.prepare(episodes, episode)
   records = {}
   for key, controller in columns.items():
     summary[key] = controller.evaluate(episodes).summary()
