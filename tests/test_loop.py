@@ -89,6 +89,32 @@ def test_the_evaluation_is_lowered_while_the_chunk_compiles(monkeypatch):
   assert metrics["eval/episode_success"] == 0.5 and metrics["compile/eval_s"] > 0
 
 
+def test_an_evaluation_that_fails_to_trace_is_raised_once_the_chunk_has_compiled(monkeypatch):
+  """The error of the evaluation's tracing reaches the caller, but only after the chunk's
+  compile, running in a thread, has finished (a process that exits while XLA compiles in a
+  thread aborts)."""
+  lower = loop.programs_lib.lower_program
+  chunk_done = []
+
+  def recording(name, fn, args, donate_argnums=(), cache=None):
+    finish = lower(name, fn, args, donate_argnums, cache)
+
+    def slow_finish():
+      time.sleep(0.3)
+      compiled = finish()
+      chunk_done.append(True)
+      return compiled
+    return slow_finish
+
+  def broken(params):
+    raise ValueError("no evaluation here")
+
+  monkeypatch.setattr(loop.programs_lib, "lower_program", recording)
+  with pytest.raises(ValueError, match="no evaluation here"):
+    loop.run_chunks(toy_trainer(ToyConfig(num_timesteps=20)), evaluate_fn=broken)
+  assert chunk_done == [True]
+
+
 def test_stops_after_the_first_evaluation_that_solves():
   steps = []
   state, metrics = loop.run_chunks(

@@ -351,8 +351,12 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
   chunk_compile = Background(programs_lib.lower_program(
       "chunk", trainer.chunk, (state,), donate_argnums=(0,), cache=programs))
   t_eval = time.monotonic()
-  finish_eval = programs_lib.lower_program(
-      "evaluate", evaluate_fn or trainer.evaluate_params, (example_params,), cache=programs)
+  try:
+    finish_eval = programs_lib.lower_program(
+        "evaluate", evaluate_fn or trainer.evaluate_params, (example_params,), cache=programs)
+  except Exception:
+    chunk_compile.wait()  # a process that exits while XLA compiles in a thread aborts
+    raise
   eval_compile = Background(lambda: (finish_eval(), time.monotonic() - t_eval))
   chunk = chunk_compile.result()
   compiled = {"compile/chunk_s": time.monotonic() - t0}

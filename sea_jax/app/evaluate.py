@@ -239,8 +239,14 @@ def evaluate_run(run_dir: os.PathLike | str, checkpoint: Optional[int] = None,
                          "members": len(loaded.setup.members)}
     if chosen.hyperparams:  # a sweep: the member's own settings
       summary["member"]["hyperparams"] = dict(chosen.hyperparams)
-  for controller in columns.values():  # every program lowered, their compiles side by side
-    controller.prepare(episodes, episode)
+  try:
+    for controller in columns.values():  # every program lowered, their compiles side by side
+      controller.prepare(episodes, episode)
+  except Exception:
+    for controller in columns.values():  # a process that exits while XLA compiles aborts
+      for compiling in controller.compiling.values():
+        compiling.wait()
+    raise
   records = {}
   for key, controller in columns.items():
     summary[key] = controller.evaluate(episodes).summary()
