@@ -277,9 +277,11 @@ def _store(path: pathlib.Path, payload: tuple) -> None:
 
 
 _TRACING = threading.RLock()
-"""Held while `lower_program` traces and lowers: JAX's tracing is not safe in two threads at
-once (two programs traced side by side, the chunk and the evaluation, got each other's hoisted
-constants: "Computation compiled for 181 inputs but called with 112"), XLA's compiles are."""
+"""Held while `lower_program` traces and lowers, so that tracing takes turns: a PPO chunk and its
+evaluation traced in two threads at once compiled into a chunk "compiled for 181 inputs but
+called with 112" (its state's leaves); which trace-time state the two shared is not known (plain
+functions with closed-over constants traced side by side did not fail). XLA's compiles, which
+`finish()` runs, are safe side by side."""
 
 
 def lower_program(name: str, fn: Callable[..., Any], args: Sequence[Any],
