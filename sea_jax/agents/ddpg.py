@@ -195,10 +195,10 @@ SEA_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
     actor_hidden_sizes=(128, 128), critic_hidden_sizes=(128, 128)))
 """Overrides that learned TASK_SPEC's tasks on 2 shared CPU cores, `DDPGConfig(**SEA_SETTINGS)`
 (with the env's `backend='fused'`): with `benchmarks/time_to_solve.py` DDPG solved `seed` in
-torque mode after 12 M env steps (109 s) and `reach` in position mode after 6.7 M (69 s); TD3
-`seed` after 14.6 M (142 s) and `reach` after 6.9 M (84 s). `num_timesteps` is a budget that leaves
-room (the CLI stops at the first solving evaluation). With the generic defaults
-(`action_repeat=1`) DDPG does not learn the arm."""
+torque mode after 13.3 M env steps (89.8 s) and `reach` in position mode after 5.3 M (46.6 s); TD3
+`seed` after 17.0 M (130.4 s) and `reach` after 6.4 M (50.2 s) (medians over training seeds
+0-2). `num_timesteps` is a budget that leaves room (the CLI stops at the first solving
+evaluation). With the generic defaults (`action_repeat=1`) DDPG does not learn the arm."""
 
 
 GUIDED_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(

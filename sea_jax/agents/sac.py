@@ -71,11 +71,11 @@ ProgressFn = loop.ProgressFn
 
 
 TORQUE_MODE_TARGET_ENTROPY = 0.0
-"""The default `target_entropy` on a `SeaEnv` in torque mode; it learned `seed` (solved in 171 s
-and, with another training seed, 133 s). The position-mode default, `-action_size`, lets a torque
-policy settle early near the start pose (0% and final errors of 1-3 rad after 25 M env steps):
-torque commands need more exploration than link-angle references, where a target of 0 plateaued
-at about 70% success on `reach`."""
+"""The default `target_entropy` on a `SeaEnv` in torque mode; it learned `seed` (solved in
+100-167 s, median 128 s, over training seeds 0-2). The position-mode default, `-action_size`,
+lets a torque policy settle early near the start pose (0% and final errors of 1-3 rad after 25 M
+env steps): torque commands need more exploration than link-angle references, where a target of 0
+plateaued at about 70% success on `reach`."""
 
 
 def default_target_entropy(env: Env) -> float:
@@ -91,8 +91,9 @@ class SACConfig(base.OffPolicyConfig):
   """Settings of a SAC run, validated on construction (the run and replay settings:
   `base.OffPolicyConfig`).
 
-  The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in 77 s, 4.8 M
-  env steps, 100% success, with `benchmarks/time_to_solve.py`) and `seed` in torque mode (171 s).
+  The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in 44-50 s,
+  4.0-4.8 M env steps, over training seeds 0-2, with `benchmarks/time_to_solve.py`) and `seed` in
+  torque mode (100-167 s).
   They are DDPG's `SEA_SETTINGS` where the two share a meaning: each action is held for 5
   control steps (`action_repeat=5`, 20 Hz decisions), 128 envs, 2 gradient steps per vectorized
   step (one per 320 env steps), a discount of 0.95 per transition (about a second), step size
