@@ -217,9 +217,13 @@ def test_chunk_ab_alternates_the_variants_programs_in_one_process():
     (["--variant", "num_envs=256", "--rounds", "0"], "--rounds: got 0"),
 ])
 def test_chunk_ab_refuses_bad_variants_before_compiling(argv, expected, capsys):
-  chunk_ab = _load_script("chunk_ab.py")
+  _assert_refused("chunk_ab.py", argv, expected, capsys)
+
+
+def _assert_refused(script: str, argv, expected: str, capsys) -> None:
+  """`main(argv)` of a benchmark script exits 2 with `expected` in its one line."""
   with pytest.raises(SystemExit) as exit_:
-    chunk_ab.main(argv)
+    _load_script(script).main(argv)
   err = capsys.readouterr().err
   assert exit_.value.code == 2 and expected in err, err
 
@@ -259,8 +263,4 @@ def test_warm_start_runs_each_start_with_its_caches_in_order():
     (["--repeats", "0"], "--repeats: got 0"),
 ])
 def test_warm_start_refuses_bad_runs(argv, expected, capsys):
-  warm_start = _load_script("warm_start.py")
-  with pytest.raises(SystemExit) as exit_:
-    warm_start.main(argv)
-  err = capsys.readouterr().err
-  assert exit_.value.code == 2 and expected in err, err
+  _assert_refused("warm_start.py", argv, expected, capsys)

@@ -131,6 +131,7 @@ class ProgramCache:
     self.directory = pathlib.Path(directory)
     self.key = key
     self.hits = self.misses = self.failures = 0
+    self._counting = threading.Lock()  # `finish()`es of one cache may run in several threads
     self.last_error: Optional[BaseException] = None
 
   def path(self, name: str, args: Sequence[Any]) -> pathlib.Path:
@@ -166,7 +167,7 @@ class ProgramCache:
         key = (str(path), donate)
         if key in _COMPILED:  # compiled earlier in this process
           _COMPILED.move_to_end(key)
-          self.hits += 1
+          self._count("hits")
           done = _COMPILED[key]
           return lambda: done
         loaded = _load(path)
@@ -189,19 +190,23 @@ class ProgramCache:
         return self._fallback(e, loaded, path, lambda: lower_program(name, fn, args,
                                                                      donate_argnums))()
       if serialized is None:
-        self.hits += 1
+        self._count("hits")
       else:  # written once it has compiled
         _store(path, (FORMAT, path.name, serialized, out_tree))
-        self.misses += 1
+        self._count("misses")
       return _keep(key, _on_leaves(compiled, out_tree))
 
     return finish
+
+  def _count(self, counter: str) -> None:
+    with self._counting:
+      setattr(self, counter, getattr(self, counter) + 1)
 
   def _fallback(self, error: BaseException, loaded: Any, path: Optional[pathlib.Path],
                 lower: Callable[[], Any]) -> Any:
     """Counts the failure and lowers the program without the cache; a file that was read but
     does not compile is removed (not read again)."""
-    self.failures += 1
+    self._count("failures")
     self.last_error = error
     if loaded is not None and path is not None:
       _remove(path)
