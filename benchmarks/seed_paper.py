@@ -134,6 +134,8 @@ def main(argv: Optional[list[str]] = None) -> int:
   parser.add_argument("--overrides", default="{}", help=argparse.SUPPRESS)
   parser.add_argument("--backend", default="fused", help=argparse.SUPPRESS)
   parser.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
+  parser.add_argument("--eval-screen", type=int, default=0, help=argparse.SUPPRESS)  # unscreened
+  parser.add_argument("--eval-share", type=float, default=0.0, help=argparse.SUPPRESS)
   args = parser.parse_args(argv)
   if args.worker:
     worker(args)

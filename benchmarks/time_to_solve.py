@@ -69,6 +69,14 @@ OPTIONAL_AGENTS = ("ppo_brax", "dmp", "demo_dpg", "demo_dpg_linear", "demo_dpg_n
 TASKS = ("seed", "reach", "reach-payload", "insert")
 DEFAULT_TASKS = ("seed", "reach")  # TASK_SPEC v2's tasks on request: --tasks reach-payload,insert
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+EVAL_INTERVAL = 2.0
+"""Default seconds of training between evaluations (`--eval-interval`)."""
+EVAL_SHARE = 0.1
+"""Default largest share of the time for evaluations (`--eval-share`, `eval_wait`)."""
+EVAL_SCREEN = 64
+"""Default episodes of an evaluation's screen (`--eval-screen`, `loop.task_spec_evaluation`'s
+`screen`, as `sea-jax train`'s): a policy far from solving costs a fraction of an evaluation, so
+evaluations can come often; a solve is still only ever declared on all 256 episodes."""
 
 # --------------------------------------------------------------------------------------------
 # Agent settings per task. Everything not named here is the module's default.
@@ -297,8 +305,8 @@ def timed_training(curve: "Curve", args: argparse.Namespace, module, config, tra
   # first solving evaluation or at the cap.
   evaluate_fn = loop.task_spec_evaluation(task_env, trainer.make_policy,
                                           evaluation.EVAL_EPISODES, evaluation.EVAL_SEED,
-                                          trainer.policy_env)
-  clock = {"last_eval_end": None, "stop": False}
+                                          trainer.policy_env, screen=args.eval_screen)
+  clock = {"last_eval_end": None, "stop": False, "last_eval_s": 0.0}
 
   def on_phase(phase):
     if phase == "train" and clock["last_eval_end"] is None:
@@ -314,7 +322,8 @@ def timed_training(curve: "Curve", args: argparse.Namespace, module, config, tra
 
   def should_evaluate(p):
     now = curve.now()
-    return now < args.cap and now - clock["last_eval_end"] >= args.eval_interval
+    return now < args.cap and now - clock["last_eval_end"] >= eval_wait(
+        args.eval_interval, args.eval_share, clock["last_eval_s"])
 
   def on_eval(p):
     end = curve.now()
@@ -323,11 +332,13 @@ def timed_training(curve: "Curve", args: argparse.Namespace, module, config, tra
     if end > args.cap:  # the evaluation ran past the cap: it does not count
       clock["stop"] = True
       return
-    clock["last_eval_end"] = end
+    clock["last_eval_end"], clock["last_eval_s"] = end, p.metrics["eval/time_s"]
     result = score(p.metrics)
+    episodes = int(p.metrics["eval/episodes"])
     curve.add(wall_s=end, env_steps=p.env_steps, chunks=p.chunk, eval_s=p.metrics["eval/time_s"],
-              **result)
-    if result["success_rate"] >= evaluation.SOLVE_RATE:
+              episodes=episodes, **result)
+    # Solved only on all 256 episodes (a screened-out evaluation has fewer, and a lower rate).
+    if result["success_rate"] >= evaluation.SOLVE_RATE and episodes == evaluation.EVAL_EPISODES:
       clock["stop"] = True
 
   def should_stop(p):
@@ -434,8 +445,12 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
   """The table row of a run's record."""
   from sea_jax.envs import evaluation
   points = run.get("curve", [])
-  solved = [p for p in points if p["success_rate"] >= evaluation.SOLVE_RATE]
-  best = max(points, key=lambda p: (p["success_rate"], -p["final_error_median"]), default=None)
+  # Evaluations of all 256 episodes (a screened-out one has only its screen's: `episodes`).
+  whole = [p for p in points if p.get("episodes", evaluation.EVAL_EPISODES)
+           == evaluation.EVAL_EPISODES]
+  solved = [p for p in whole if p["success_rate"] >= evaluation.SOLVE_RATE]
+  best = max(whole or points, key=lambda p: (p["success_rate"], -p["final_error_median"]),
+             default=None)
   at = solved[0] if solved else (points[-1] if points else None)
   steps = at["env_steps"] if at else None
   return {
@@ -450,6 +465,7 @@ def summarize(run: dict[str, Any]) -> dict[str, Any]:
       "compile_chunk_s": run.get("compile_chunk_s"),
       "mjx_check_success_rate": (run.get("mjx_check") or {}).get("success_rate"),
       "evaluations": len(points),
+      "whole_evaluations": len(whole),
       # The solving (or last) evaluation's contact forces, on a task with contacts.
       **{k: at.get(k) if at else None for k in CONTACT_KEYS},
       "status": run.get("status", "ok"),
@@ -555,10 +571,22 @@ def format_range(row: dict[str, Any], key: str, spec: str, scale: float = 1.0,
   return text
 
 
+def eval_wait(interval: float, share: float, last_eval_s: float) -> float:
+  """Seconds of training before the next evaluation: `interval`, or longer where the last
+  evaluation took so long that evaluations would be more than `share` of the time (0: always
+  `interval`). With a screen, a far-off policy's evaluations are short and come every
+  `interval`; once the screen passes, the whole evaluations are about 4x longer and come less
+  often, instead of taking a quarter of the time while the policy closes in."""
+  if share <= 0:
+    return interval
+  return max(interval, last_eval_s * (1.0 - share) / share)
+
+
 def run_one(agent: str, task: str, cap: float, eval_interval: float, backend: str,
             curve_path: pathlib.Path, overrides: dict[str, Any], profile: bool = False,
             script: str = __file__, cpus: Optional[set[int]] = None,
-            cache_dir: Optional[str] = None) -> dict[str, Any]:
+            cache_dir: Optional[str] = None, eval_screen: int = 0,
+            eval_share: float = 0.0) -> dict[str, Any]:
   """Starts the worker process of one run (`script --worker ...`, this one's by default) and
   waits for it (at most the cap and a grace, and a grace for compiles); `cpus` pins it to
   those CPU cores; `cache_dir` is the persistent compilation cache of a worker that uses one
@@ -567,7 +595,8 @@ def run_one(agent: str, task: str, cap: float, eval_interval: float, backend: st
   cmd = [sys.executable, os.path.abspath(script), "--worker", "--agent", agent, "--task", task,
          "--cap", str(cap), "--eval-interval", str(eval_interval), "--backend", backend,
          "--curve", str(curve_path), "--overrides", json.dumps(overrides),
-         "--start", repr(start)] + (["--profile"] if profile else [])
+         "--start", repr(start), "--eval-screen", str(eval_screen), "--eval-share", str(eval_share)
+         ] + (["--profile"] if profile else [])
   env = dict(os.environ)
   env.pop("JAX_COMPILATION_CACHE_DIR", None)
   env["SEA_JAX_CACHE_DIR"] = cache_dir or "off"
@@ -600,8 +629,15 @@ def main(argv: Optional[list[str]] = None) -> int:
                       help=f"comma-separated, of {AGENTS + OPTIONAL_AGENTS}")
   parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
                       help=f"comma-separated, of {TASKS} (default {','.join(DEFAULT_TASKS)})")
-  parser.add_argument("--eval-interval", type=float, default=5.0,
+  parser.add_argument("--eval-interval", type=float, default=EVAL_INTERVAL,
                       help="seconds of training between evaluations")
+  parser.add_argument("--eval-screen", type=int, default=EVAL_SCREEN,
+                      help="episodes of each evaluation's screen, a divisor of 256 (the rest "
+                           "run only if these succeed at evaluation.screen_threshold; 0: every "
+                           "evaluation runs all 256)")
+  parser.add_argument("--eval-share", type=float, default=EVAL_SHARE,
+                      help="largest share of the time that evaluations may take: after a long "
+                           "evaluation the next waits longer than --eval-interval (0: never)")
   parser.add_argument("--backend", default="fused", choices=("fused", "mjx"),
                       help="physics backend of the training and evaluation envs")
   parser.add_argument("--out", default=str(RESULTS / "time_to_solve.json"))
@@ -636,6 +672,11 @@ def main(argv: Optional[list[str]] = None) -> int:
   agents = parse_list(parser, "--agents", args.agents, AGENTS + OPTIONAL_AGENTS)
   tasks = parse_list(parser, "--tasks", args.tasks, TASKS)
   seeds = parse_seeds(parser, args.seeds)
+  if args.eval_screen not in (0, 1, 2, 4, 8, 16, 32, 64, 128):
+    parser.error(f"--eval-screen: got {args.eval_screen}, must be 0 (off) or a divisor of the "
+                 "256 episodes below them (1, 2, 4, ..., 128)")
+  if not 0 <= args.eval_share < 1:
+    parser.error(f"--eval-share: got {args.eval_share}, must be in [0, 1) (0: off)")
   if not 1 <= args.parallel <= len(os.sched_getaffinity(0)):
     parser.error(f"--parallel: got {args.parallel}, must be 1 to the "
                  f"{len(os.sched_getaffinity(0))} core(s) this process may use")
@@ -656,8 +697,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     except (OSError, ValueError) as e:
       parser.error(f"--merge: cannot read {out}: {e}")
     for key, value in (("cap_s", args.cap), ("eval_interval_s", args.eval_interval),
-                       ("backend", args.backend)):
-      if earlier.get(key) != value:
+                       ("backend", args.backend), ("eval_screen", args.eval_screen),
+                       ("eval_share", args.eval_share)):
+      if earlier.get(key, 0 if key in ("eval_screen", "eval_share") else None) != value:
         parser.error(f"--merge: {out} has {key}={earlier.get(key)!r}, this run {value!r}; "
                      "merged rows must be measured alike")
   out.parent.mkdir(parents=True, exist_ok=True)
@@ -685,7 +727,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     run_overrides = {} if agent == "classical" else {
         **overrides, **({} if seed is None else {"seed": seed})}
     run = run_one(agent, task, args.cap, args.eval_interval, args.backend,
-                  work / f"{agent}_{task}_{seed}.json", run_overrides, args.profile, cpus=cpus)
+                  work / f"{agent}_{task}_{seed}.json", run_overrides, args.profile, cpus=cpus,
+                  eval_screen=args.eval_screen, eval_share=args.eval_share)
     run["seed"] = seed
     run["load_before"], run["load_after"] = load, _load()
     run["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
@@ -713,6 +756,7 @@ def main(argv: Optional[list[str]] = None) -> int:
   rows = aggregate(seed_rows)
   result = {"task_spec": "TASK_SPEC v2: solved = >= 90% of 256 deterministic episodes",
             "cap_s": args.cap, "eval_interval_s": args.eval_interval, "backend": args.backend,
+            "eval_screen": args.eval_screen, "eval_share": args.eval_share,
             "machine": machine,
             "rows": rows, "seed_rows": seed_rows, "runs": runs}
   tmp = out.with_suffix(".tmp")

@@ -30,7 +30,8 @@ from sea_jax.agents import registry
 import probe_envs
 
 RUN_FIELDS = ("num_timesteps", "num_envs", "episode_length", "action_repeat", "seed",
-              "eval_every", "eval_episodes", "eval_seed", "stop_success_rate", "num_devices")
+              "eval_every", "eval_episodes", "eval_seed", "eval_screen", "stop_success_rate",
+              "num_devices")
 CONFIG_CLASSES = sorted({algo.load()[1] for algo in registry.ALGOS.values()},
                         key=lambda c: c.__name__)
 
@@ -56,7 +57,7 @@ def test_every_agent_config_has_the_run_settings_under_the_same_names(cls):
 @pytest.mark.parametrize("field, value", [
     ("num_timesteps", 0), ("num_envs", True), ("episode_length", 0), ("action_repeat", 1.0),
     ("seed", -1), ("eval_every", -1), ("eval_episodes", 0), ("eval_seed", None),
-    ("stop_success_rate", 1.5), ("stop_success_rate", float("nan")), ("num_devices", 0)])
+    ("eval_screen", -1), ("eval_screen", 256), ("stop_success_rate", 1.5), ("stop_success_rate", float("nan")), ("num_devices", 0)])
 @pytest.mark.parametrize("cls", CONFIG_CLASSES, ids=lambda c: c.__name__)
 def test_run_settings_are_validated_once_for_every_agent(cls, field, value):
   with pytest.raises(ValueError, match=f"^{field}: got "):
@@ -188,8 +189,9 @@ def test_every_agent_evaluates_by_task_spec_on_a_sea_env(algo, monkeypatch):
   # in `test_ppo_sac.py`.)
   calls = []
 
-  def spy(eval_env, make_policy, num_episodes, seed, policy_env=loop.same_env):
-    calls.append((eval_env, num_episodes, seed, policy_env))
+  def spy(eval_env, make_policy, num_episodes, seed, policy_env=loop.same_env, screen=0,
+          target=evaluation.SOLVE_RATE):
+    calls.append((eval_env, num_episodes, seed, policy_env, screen, target))
     return lambda params: {"eval/spy": params}
 
   monkeypatch.setattr(loop, "task_spec_evaluation", spy)
@@ -197,9 +199,12 @@ def test_every_agent_evaluates_by_task_spec_on_a_sea_env(algo, monkeypatch):
                                          backend="fused", episode_length=10))
   module, config_cls = registry.ALGOS[algo].load()
   trainer = module.make_trainer(config_cls(num_envs=8, eval_episodes=4), env)
-  [(eval_env, num_episodes, seed, policy_env)] = calls
+  module.make_trainer(config_cls(num_envs=8, eval_episodes=4, eval_screen=2,
+                                 stop_success_rate=0.75), env)
+  [(eval_env, num_episodes, seed, policy_env, screen, target), screened] = calls
   assert isinstance(eval_env, env_lib.SeaEnv) and eval_env.episode_length == 500
-  assert (num_episodes, seed) == (4, evaluation.EVAL_SEED)
+  assert (num_episodes, seed, screen, target) == (4, evaluation.EVAL_SEED, 0, 0.9)
+  assert screened[1:3] + screened[4:] == (4, evaluation.EVAL_SEED, 2, 0.75)  # held to the stop
   assert policy_env is trainer.policy_env
   acting_env = policy_env(eval_env, None)  # demo-dpg without learn_dmp: the fitted DMP
   if algo == "demo-dpg":

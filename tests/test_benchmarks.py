@@ -94,7 +94,7 @@ def test_summary_row_is_the_first_solving_evaluation(tts):
 def test_merge_replaces_only_the_rerun_rows(tts, tmp_path, monkeypatch):
   def fake_run(success):
     def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
-              cpus=None):
+              cpus=None, eval_screen=0, eval_share=0.0):
       return {"agent": agent, "task": task, "status": "ok", "curve": [dict(
           wall_s=10.0, env_steps=1, success_rate=success, final_error_median=0.01)]}
     return run_one
@@ -113,7 +113,28 @@ def test_merge_replaces_only_the_rerun_rows(tts, tmp_path, monkeypatch):
   before = out.read_text()
   with pytest.raises(SystemExit):
     tts.main(["--agents", "sac", "--cap", "60", "--merge", "--out", str(out)])
+  with pytest.raises(SystemExit):  # another evaluation schedule
+    tts.main(["--agents", "sac", "--eval-screen", "0", "--merge", "--out", str(out)])
   assert out.read_text() == before
+  assert json.loads(before)["eval_screen"] == tts.EVAL_SCREEN
+
+
+def test_only_a_whole_evaluation_solves_and_is_the_best(tts):
+  # A screened-out evaluation (32 episodes) is in the curve but never the solving point, nor
+  # the best where whole evaluations exist.
+  curve = [dict(wall_s=5.0, env_steps=10, episodes=32, success_rate=0.72, final_error_median=0.1),
+           dict(wall_s=7.0, env_steps=20, episodes=256, success_rate=0.70, final_error_median=0.1),
+           dict(wall_s=9.0, env_steps=30, episodes=32, success_rate=0.70, final_error_median=0.1),
+           dict(wall_s=11.0, env_steps=40, episodes=256, success_rate=0.93,
+                final_error_median=0.02)]
+  row = tts.summarize({"agent": "ppo", "task": "reach", "curve": curve[:3]})
+  assert not row["solved"] and row["best_success_rate"] == 0.70 and row["whole_evaluations"] == 1
+  row = tts.summarize({"agent": "ppo", "task": "reach", "curve": curve})
+  assert row["solved"] and row["time_to_solve_s"] == 11.0 and row["env_steps"] == 40
+  assert row["evaluations"] == 4 and row["whole_evaluations"] == 2
+  # A curve from before the screen (no `episodes`): every point is a whole evaluation.
+  old = [{k: v for k, v in p.items() if k != "episodes"} for p in curve]
+  assert tts.summarize({"agent": "ppo", "task": "reach", "curve": old})["time_to_solve_s"] == 11.0
 
 
 def test_seeds_run_one_process_each_and_the_row_is_their_median_and_range(tts, tmp_path,
@@ -122,7 +143,7 @@ def test_seeds_run_one_process_each_and_the_row_is_their_median_and_range(tts, t
   seen = []
 
   def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
-              cpus=None):
+              cpus=None, eval_screen=0, eval_share=0.0):
     seen.append((agent, overrides.get("seed")))
     t = times[overrides["seed"]] if agent != "classical" else 1.0
     curve = [dict(wall_s=t or 60.0, env_steps=int(10 * (t or 60)), success_rate=0.95 if t else
@@ -170,7 +191,7 @@ def test_profile_asks_each_run_for_its_breakdown_and_prints_the_table(tts, tmp_p
                            "other": 0.1, "host": 0.1, "evaluation": 0.5}}
 
   def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
-              cpus=None):
+              cpus=None, eval_screen=0, eval_share=0.0):
     asked.append(profile)
     return {"agent": agent, "task": task, "status": "ok", "breakdown": breakdown, "curve": [
         dict(wall_s=10.0, env_steps=1, success_rate=1.0, final_error_median=0.01)]}
@@ -233,7 +254,7 @@ def test_insert_runs_on_mjx_and_its_rows_carry_the_peak_contact_force(tts, tmp_p
   seen = []
 
   def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
-              cpus=None):
+              cpus=None, eval_screen=0, eval_share=0.0):
     seen.append((overrides["seed"], frozenset(cpus)))
     time.sleep(0.3)  # long enough for the runs to overlap, so both cores are in use
     curve = [dict(wall_s=w, env_steps=100 * w, success_rate=0.1 * w,
@@ -258,3 +279,13 @@ def test_insert_runs_on_mjx_and_its_rows_carry_the_peak_contact_force(tts, tmp_p
   with pytest.raises(SystemExit) as e:
     tts.main(["--agents", "ppo", "--tasks", "insert", "--parallel", "99", "--out", str(out)])
   assert e.value.code == 2 and seen == []
+
+
+def test_evaluations_wait_longer_after_a_long_one(tts):
+  # At most a tenth of the time in evaluations: a screen (0.11 s) every 2 s, a whole
+  # evaluation (0.49 s) only after 4.4 s of training.
+  assert tts.eval_wait(2.0, 0.1, 0.11) == 2.0
+  assert tts.eval_wait(2.0, 0.1, 0.49) == pytest.approx(4.41)
+  assert tts.eval_wait(5.0, 0.0, 3.0) == 5.0  # share 0: the fixed interval
+  with pytest.raises(SystemExit):
+    tts.main(["--eval-share", "1", "--agents", "ppo"])

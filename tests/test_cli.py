@@ -109,6 +109,7 @@ def test_train_writes_config_metrics_checkpoints_and_events(ddpg_run):
   assert config["agent"]["num_envs"] == 4 and config["agent"]["td3"] is False
   assert config["agent"]["actor_hidden_sizes"] == [16]
   assert config["agent"]["stop_success_rate"] == evaluation.SOLVE_RATE  # the CLI's default
+  assert config["agent"]["eval_screen"] == evaluation.SCREEN_EPISODES  # (unused: 4 episodes)
   assert config["run"]["eval_episodes"] == 4
 
   rows = runs.read_metrics(ddpg_run)
@@ -293,7 +294,7 @@ def test_a_demo_dpg_run_is_evaluated_beside_its_dmp_alone(tmp_path, capsys):
   from sea_jax.app import evaluate
   small = ["--demo-dpg.num-envs", 8, "--demo-dpg.steps-per-chunk", 4, "--demo-dpg.batch-size", 8,
            "--demo-dpg.replay-size", 64, "--demo-dpg.hidden-sizes", 16,
-           "--demo-dpg.eval-every", 0, "--demo-dpg.variant", "linear"]
+           "--demo-dpg.eval-every", 0, "--demo-dpg.variant", "linear", "--eval-episodes", 4]
   code, _, err = _run(["train", "--algo", "demo-dpg", "--task", "reach-payload", "--runs-dir",
                        tmp_path, "--name", "d", "--max-chunks", 1, *small], capsys)
   assert code == 0, err
@@ -391,6 +392,10 @@ def test_a_failing_benchmark_script_is_one_line(tmp_path, monkeypatch, capfd):
     (["train", "--ppo.learning-rate", "fast"], "--ppo.learning-rate"),
     (["train", "--env.backend", "warp"], "--env.backend: got 'warp'"),
     (["train", "--eval-episodes", "0"], "--eval-episodes: got 0"),
+    (["train", "--ppo.eval-screen", "256"], "--ppo.eval-screen: got 256, must be an integer in "
+     "[0, 255]"),
+    (["train", "--ppo.eval-screen", "100"], "--ppo.eval-screen: got 100, must divide "
+     "eval_episodes (256) or be 0"),
     (["train", "--algo", "ddpg", "--ddpg.td3"], "--algo td3"),
     (["train", "--algo", "ddpg", "--ddpg.guided.trust-region", "policy"],
      "--ddpg.guided.trust-region: got 'policy', expected one of 'controller', 'actor'"),
@@ -660,3 +665,21 @@ def test_the_classical_controller_is_shared_by_the_runs_of_an_env():
   # Another task, another controller.
   seed = dataclasses.replace(spec, env=dataclasses.replace(spec.env, task="seed"))
   assert evaluate._classical(seed) is not first and evaluate._classical(seed).env(None) is not env
+
+
+def test_training_evaluations_follow_the_agent_configs_screen():
+  # `--<algo>.eval-screen N` screens the evaluations during training; `--eval-episodes` at or
+  # below the screen drops it (nothing left to screen for).
+  from sea_jax.agents import ppo
+  from sea_jax.envs import env as env_lib
+  spec = session.RunSpec(algo="ppo", env=env_lib.EnvConfig(task="reach"),
+                         agent=ppo.PPOConfig(eval_screen=32), options=dict(session.RUN_OPTIONS))
+  assert session.eval_schedule(spec) == (256, evaluation.EVAL_SEED, 32)
+  few = dataclasses.replace(spec, options={**spec.options, "eval_episodes": 32})
+  assert session.eval_schedule(few) == (32, evaluation.EVAL_SEED, 0)
+  odd = dataclasses.replace(spec, options={**spec.options, "eval_episodes": 48})
+  assert session.eval_schedule(odd) == (48, evaluation.EVAL_SEED, 0)  # 32 does not divide 48
+  more = dataclasses.replace(spec, options={**spec.options, "eval_episodes": 512})
+  assert session.eval_schedule(more) == (512, evaluation.EVAL_SEED, 32)
+  plain = dataclasses.replace(spec, agent=ppo.PPOConfig())
+  assert session.eval_schedule(plain) == (256, evaluation.EVAL_SEED, 0)

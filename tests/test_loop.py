@@ -210,3 +210,90 @@ def test_evaluation_metrics_report_contact_forces_only_where_the_task_has_them()
   metrics = loop.evaluation_metrics(result._replace(peak_contact_force=forces))
   assert float(metrics["eval/peak_contact_force_median"]) == 25.0
   assert float(metrics["eval/peak_contact_force_max"]) == 120.0
+
+
+def test_a_screened_evaluation_is_the_whole_one_or_its_first_episodes(monkeypatch):
+  # The episodes are stood in for (no physics): episode i of the evaluation seed succeeds where
+  # `succeeds[i]`, its return is i, and its final error 1 / (i + 1); so which episodes an
+  # evaluation ran shows in its metrics.
+  from sea_jax.envs import evaluation
+  keys = evaluation.evaluation_keys(8)
+  succeeds = jnp.asarray([True, True, False, True, True, True, True, True])
+
+  blocks_run = []
+
+  def episodes(env, policy, episode_keys):
+    jax.debug.callback(lambda: blocks_run.append(1))  # once per block that runs
+    index = jnp.argmax(jnp.all(episode_keys[:, None] == keys[None], axis=-1), axis=1)
+    f = index.astype(jnp.float32)
+    return evaluation.EvalResult(success=succeeds[index], final_error=1 / (f + 1),
+                                 final_speed=0 * f, episode_return=f, peak_torque=f,
+                                 blowups=0 * f, action_saturation=0 * f)
+
+  monkeypatch.setattr(evaluation, "evaluate_keys", episodes)
+  monkeypatch.setattr(evaluation, "evaluate",
+                      lambda env, policy, num_episodes, seed: episodes(
+                          env, policy, evaluation.evaluation_keys(num_episodes, seed)))
+  make_policy = lambda params, deterministic=True: None  # noqa: E731
+
+  def run(episodes, **screen):
+    metrics = jax.jit(loop.task_spec_evaluation(None, make_policy, episodes,
+                                                evaluation.EVAL_SEED, **screen))(0.0)
+    return {k: float(v) for k, v in metrics.items()}
+
+  whole, first = run(8), run(4)
+  assert (whole["eval/success_rate"], whole["eval/return_mean"]) == (7 / 8, 3.5)
+  assert (first["eval/success_rate"], first["eval/return_mean"]) == (3 / 4, 1.5)
+  # 3 of the first 4 succeed: a screen of 4 passes where its threshold is at most 3/4 and
+  # reports all 8 episodes (thresholds: 0 for a target of 0, 0.9 - 3 x 0.15 = 0.45 for 0.9),
+  for target in (0.0, 0.9):
+    blocks_run.clear()
+    passed = run(8, screen=4, target=target)
+    assert passed.pop("eval/screened_out") == 0.0 and passed == pytest.approx(whole), target
+    assert len(blocks_run) == 2
+  # and fails above it (0.84 for 0.99, 1 for 1), reporting the screen's 4 episodes.
+  for target in (0.99, 1.0):
+    blocks_run.clear()
+    out = run(8, screen=4, target=target)
+    assert out.pop("eval/screened_out") == 1.0 and out == pytest.approx(first), target
+    assert len(blocks_run) == 1  # the other block did not run
+  # Blocks of 2: the first (episodes 0 and 1) passes a target of 1, then all 4 blocks run.
+  assert run(8, screen=2, target=1.0) == pytest.approx({**whole, "eval/screened_out": 0.0})
+  with pytest.raises(ValueError, match="screen: got 3, must divide the 8 episodes"):
+    loop.task_spec_evaluation(None, make_policy, 8, evaluation.EVAL_SEED, screen=3)
+  with pytest.raises(ValueError, match=r"screen: got 8, must be an integer in \[1, 7\]"):
+    loop.task_spec_evaluation(None, make_policy, 8, evaluation.EVAL_SEED, screen=8)
+
+
+def test_the_screen_threshold_is_the_target_less_three_binomial_deviations():
+  from sea_jax.envs import evaluation
+  assert evaluation.screen_threshold(0.9, 32) == pytest.approx(0.9 - 3 * (0.09 / 32) ** 0.5)
+  assert 23 / 32 < evaluation.screen_threshold(0.9, 32) < 24 / 32  # 24 of 32 pass, 23 do not
+  assert evaluation.screen_threshold(1.0, 32) == 1.0  # one failure already misses 100%
+  assert evaluation.screen_threshold(0.0, 32) == 0.0
+  assert evaluation.screen_threshold(0.5, 4) == 0.0  # too few episodes to screen anything out
+  # The first keys of a larger evaluation are a smaller one's: a screen's episodes are its
+  # evaluation's first.
+  np.testing.assert_array_equal(evaluation.evaluation_keys(256)[:32],
+                                evaluation.evaluation_keys(32))
+
+
+def test_the_learning_curve_marks_screened_out_evaluations(tmp_path, monkeypatch):
+  # `sea-jax eval`'s learning curve from a metrics log whose first evaluations were screened out.
+  from matplotlib.axes import Axes
+  from sea_jax.app import plots
+  rows = [{"chunk": i, "env_steps": 100 * i, "eval/success_rate": s, "eval/episodes": n,
+           "eval/screened_out": float(n == 64), "eval/final_error_median": 0.1,
+           "eval/final_error_p90": 0.2} for i, (s, n) in enumerate(
+               [(0.0, 64), (0.3, 64), (0.85, 256), (0.93, 256)], 1)]
+  drawn = []
+  original = Axes.plot
+
+  def plot(self, *args, **kwargs):
+    drawn.append(kwargs.get("label"))
+    return original(self, *args, **kwargs)
+
+  monkeypatch.setattr(Axes, "plot", plot)
+  path = tmp_path / "curve.png"
+  plots.learning_curve(rows, path)
+  assert path.stat().st_size > 0 and "screen only (64 episodes)" in drawn

@@ -180,7 +180,8 @@ def test_the_cli_preset_starts_from_the_papers_setup(capsys):
   argv = ["--algo", "ddpg", "--preset", "paper", "--ddpg.seed", "3", "--env.substeps", "5"]
   args = cli._parse(cli._train_args_class("ddpg", "paper"), argv, "sea-jax train")
   spec = cli._spec_from_args(args)
-  env_config, config = paper.setup("ddpg", seed=3, stop_success_rate=evaluation.SOLVE_RATE)
+  env_config, config = paper.setup("ddpg", seed=3, stop_success_rate=evaluation.SOLVE_RATE,
+                                  eval_screen=evaluation.SCREEN_EPISODES)
   assert spec.env == dataclasses.replace(env_config, substeps=5)  # other flags change it further
   assert spec.agent == config
   # The plain defaults are untouched by the preset's existence.

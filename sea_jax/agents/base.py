@@ -86,6 +86,13 @@ class RunConfig:
   """Episodes per evaluation (TASK_SPEC: 256)."""
   eval_seed: int = evaluation.EVAL_SEED
   """Seed of the evaluation episodes (TASK_SPEC's fixed seed), the same at every evaluation."""
+  eval_screen: int = 0
+  """Screened evaluations (`loop.task_spec_evaluation`'s `screen`): run this many of the
+  `eval_episodes` first and the rest only if their success rate reaches
+  `evaluation.screen_threshold` of `stop_success_rate` (TASK_SPEC's 0.9 where that is None);
+  0: every evaluation runs all `eval_episodes`. A divisor of `eval_episodes` below it (the
+  episodes run in blocks of this many). A screened-out evaluation reports its screen's episodes
+  (`eval/episodes`, `eval/screened_out`)."""
   stop_success_rate: Optional[float] = None
   """`train` stops after the first evaluation whose success rate (`eval/episode_success`) is
   >= this (TASK_SPEC's solve criterion is 0.9); None: never."""
@@ -98,6 +105,10 @@ class RunConfig:
       validate.integer(name, getattr(self, name), low=1)
     for name in ("seed", "eval_seed", "eval_every"):
       validate.integer(name, getattr(self, name), low=0)
+    validate.integer("eval_screen", self.eval_screen, low=0, high=self.eval_episodes - 1)
+    if self.eval_screen and self.eval_episodes % self.eval_screen:
+      raise ValueError(f"eval_screen: got {self.eval_screen}, must divide eval_episodes "
+                       f"({self.eval_episodes}) or be 0")
     for name in ("episode_length", "num_devices"):
       validate.integer(name, getattr(self, name), low=1, optional=True)
     validate.real("stop_success_rate", self.stop_success_rate, low=0, high=1, optional=True)
@@ -106,6 +117,13 @@ class RunConfig:
   def env_steps_per_chunk(self) -> int:
     """Env steps of one compiled chunk (all envs, all devices); each agent defines it."""
     raise NotImplementedError(f"{type(self).__name__} defines no env_steps_per_chunk")
+
+
+def screen_target(config: RunConfig) -> float:
+  """The success rate a screened evaluation is held to (`RunConfig.eval_screen`): the run's
+  `stop_success_rate`, or TASK_SPEC's solve rate where the run has none."""
+  stop = config.stop_success_rate
+  return evaluation.SOLVE_RATE if stop is None else float(stop)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -424,7 +442,8 @@ def build_trainer(config: RunConfig, layout: Layout, agent: Agent) -> loop.Train
   if isinstance(eval_env, env_lib.SeaEnv):
     evaluate_params = loop.task_spec_evaluation(eval_env, agent.make_policy,
                                                 config.eval_episodes, config.eval_seed,
-                                                agent.policy_env)
+                                                agent.policy_env, screen=config.eval_screen,
+                                                target=screen_target(config))
   else:
     eval_length = getattr(eval_env, "episode_length", None) or layout.episode_length
     evaluate_params = generic_evaluation(eval_env, agent.make_policy, config.eval_episodes,

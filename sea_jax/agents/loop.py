@@ -13,7 +13,8 @@ Public API:
     eval_at_start) -> (state, metrics)`; `Hooks`, `Progress`.
   `wait_ready(tree)`: wait for a compiled call so that Ctrl-C is handled while it runs.
   `evaluation_metrics(result)`: TASK_SPEC's evaluation as scalar metrics.
-  `task_spec_evaluation(eval_env, make_policy, num_episodes, seed)`: `evaluate_params` from it.
+  `task_spec_evaluation(eval_env, make_policy, num_episodes, seed, policy_env, screen, target)`:
+    `evaluate_params` from it, screened by its first `screen` episodes where `screen` > 0.
   `episode_metrics(num_episodes, sums)`: a chunk's per-episode training metrics over devices.
   `full_length_env(env)`: the task's full-length env for that evaluation.
 """
@@ -33,6 +34,7 @@ from jax.sharding import Mesh
 
 from sea_jax.envs import env as env_lib
 from sea_jax.envs import evaluation
+from sea_jax.sim import validate
 from sea_jax.agents import parallel
 from sea_jax.agents import programs as programs_lib
 
@@ -143,16 +145,64 @@ def evaluation_metrics(result: evaluation.EvalResult) -> dict[str, jax.Array]:
 
 
 def task_spec_evaluation(eval_env: Env, make_policy: Callable[..., Policy], num_episodes: int,
-                         seed: int, policy_env: Callable[[Env, Any], Env] = same_env
+                         seed: int, policy_env: Callable[[Env, Any], Env] = same_env,
+                         screen: int = 0, target: float = evaluation.SOLVE_RATE
                          ) -> Callable[[Any], dict[str, jax.Array]]:
   """`evaluate_params(params) -> metrics`: TASK_SPEC's evaluation (`evaluation_metrics`) of the
   deterministic `make_policy(params)` on `num_episodes` episodes of `eval_env` from `seed`,
-  in `policy_env(eval_env, params)` (see `Trainer.policy_env`)."""
+  in `policy_env(eval_env, params)` (see `Trainer.policy_env`).
+
+  With `screen` > 0 (a divisor of `num_episodes`), a screened evaluation: the episodes run in
+  blocks of `screen`, one block at a time (a `lax.while_loop` over one compiled rollout of
+  `screen` episodes), the first block always and the others only if its success rate reaches
+  `evaluation.screen_threshold(target, screen)`. Where it does, the metrics are the whole
+  evaluation's (the same episodes and metrics as unscreened, to float rounding;
+  `eval/screened_out` = 0); otherwise the first block's alone (`eval/episodes` = `screen`,
+  `eval/screened_out` = 1), which never reach `target`. A far-off policy costs one block, a
+  good one `num_episodes / screen` blocks in a row (narrower batches than one of all).
+  """
+  if screen:
+    validate.integer("screen", screen, low=1, high=num_episodes - 1)
+    if num_episodes % screen:
+      raise ValueError(f"screen: got {screen}, must divide the {num_episodes} episodes")
+    threshold = evaluation.screen_threshold(target, screen)
+
   def evaluate_params(params):
     policy = evaluation.obs_policy(make_policy(params, deterministic=True))
     env = policy_env(eval_env, params)
-    return evaluation_metrics(evaluation.evaluate(env, policy, num_episodes=num_episodes,
-                                                  seed=seed))
+    if not screen:
+      return evaluation_metrics(evaluation.evaluate(env, policy, num_episodes=num_episodes,
+                                                    seed=seed))
+    blocks = num_episodes // screen
+    keys = evaluation.evaluation_keys(num_episodes, seed)
+    keys = keys.reshape((blocks, screen) + keys.shape[1:])
+
+    def block(i):
+      return evaluation.evaluate_keys(env, policy, keys[i])
+
+    shapes = jax.eval_shape(block, 0)
+    results = jax.tree.map(lambda x: jnp.zeros((blocks,) + x.shape, x.dtype), shapes)
+
+    def body(carry):
+      i, results, go = carry
+      result = block(i)
+      results = jax.tree.map(lambda buf, x: buf.at[i].set(x), results, result)
+      go = jnp.where(i == 0, result.success_rate >= threshold, go)
+      return i + 1, results, go
+
+    _, results, passed = jax.lax.while_loop(
+        lambda carry: (carry[0] < blocks) & carry[2], body,
+        (jnp.zeros((), jnp.int32), results, jnp.ones((), bool)))
+
+    def whole(results):
+      episodes = jax.tree.map(lambda x: x.reshape((num_episodes,) + x.shape[2:]), results)
+      return {**evaluation_metrics(episodes), "eval/screened_out": jnp.zeros((), jnp.float32)}
+
+    def screened_out(results):
+      return {**evaluation_metrics(jax.tree.map(lambda x: x[0], results)),
+              "eval/screened_out": jnp.ones((), jnp.float32)}
+
+    return jax.lax.cond(passed, whole, screened_out, results)
   return evaluate_params
 
 

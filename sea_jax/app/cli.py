@@ -502,26 +502,30 @@ def _default_agent_config(algo: str, action_mode: Optional[str] = None):
   """The CLI's default config of an algorithm: the module's tuned settings for the SEA tasks
   (`ddpg.SEA_SETTINGS`) where it has them, in torque mode its `TORQUE_SETTINGS` over them
   (`ppo.TORQUE_SETTINGS`), and a run that stops once it solves the task (TASK_SPEC's 90%), so
-  that a plain `sea-jax train` ends when it has a controller."""
+  that a plain `sea-jax train` ends when it has a controller, with evaluations screened by
+  their first `evaluation.SCREEN_EPISODES` episodes (a far-off policy costs a quarter of an
+  evaluation)."""
   from sea_jax.envs import evaluation
   module, config_cls = _algo_module(algo)
   overrides = dict(getattr(module, "SEA_SETTINGS", {}))
   if action_mode == "torque":
     overrides.update(getattr(module, "TORQUE_SETTINGS", {}))
   overrides["stop_success_rate"] = evaluation.SOLVE_RATE
+  overrides["eval_screen"] = evaluation.SCREEN_EPISODES
   overrides.update(dict(ALGOS[algo].fixed))
   return config_cls(**overrides)
 
 
 def _preset_defaults(algo: str, preset: str) -> tuple[Any, Any]:
   """`(env config, agent config)` of `--preset` (the paper's: `sea_jax.agents.paper.setup`),
-  stopping once it solves the task like the CLI's defaults."""
+  stopping once it solves the task, and screening its evaluations, like the CLI's defaults."""
   from sea_jax.agents import paper
   from sea_jax.envs import evaluation
   if algo not in paper.ALGOS:
     raise CliError(f"--preset {preset}: got --algo {algo}, allowed "
                    f"{', '.join(paper.ALGOS)} (the source paper's learners)")
-  env_config, agent = paper.setup(algo, stop_success_rate=evaluation.SOLVE_RATE)
+  env_config, agent = paper.setup(algo, stop_success_rate=evaluation.SOLVE_RATE,
+                                  eval_screen=evaluation.SCREEN_EPISODES)
   return env_config, agent
 
 

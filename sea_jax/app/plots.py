@@ -57,6 +57,12 @@ def learning_curve(rows: Sequence[Mapping[str, Any]], path: os.PathLike | str,
   if evals:
     top.plot(e_steps, [100 * r["eval/success_rate"] for r in evals], "o-", color="tab:blue",
              label="learned policy" + (f" (median of {len(members)})" if members else ""))
+    # Screened-out evaluations (`eval_screen`) hold only their screen's episodes: open marks.
+    screened = [i for i, r in enumerate(evals) if r.get("eval/screened_out") == 1.0]
+    if screened:
+      top.plot(e_steps[screened], [100 * evals[i]["eval/success_rate"] for i in screened], "o",
+               mfc="white", color="tab:blue",
+               label=f"screen only ({int(evals[screened[0]]['eval/episodes'])} episodes)")
   top.axhline(90, color="gray", ls="--", lw=1, label="solved (90%)")
   top.set_ylim(-3, 103)
   top.set_ylabel("success rate (%)")

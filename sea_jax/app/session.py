@@ -18,7 +18,7 @@ Public API:
     `forget_setups()`); `initial_state(setup)`; `kept_program(programs, key, build)`: a
     function for `jax.jit` built once per key (a setup's, `eval`'s controllers').
   `restore_state(setup, run_dir, chunk, fallback, notify)`: a checkpoint's `TrainState`.
-  `eval_schedule(spec)`: episodes and seed of the evaluations during training.
+  `eval_schedule(spec)`: episodes, seed and screen of the evaluations during training.
   `TrainSession(...).run() -> exit code`.
   `setup_compilation_cache()`: XLA's persistent compilation cache for the commands;
     `programs_directory()`, `program_cache(spec, ...)`: the commands' exported programs (no
@@ -40,6 +40,7 @@ import threading
 import time
 from typing import Any, Callable, Optional, Sequence
 
+from sea_jax.agents import base
 from sea_jax.agents import loop
 from sea_jax.agents import population
 from sea_jax.agents import programs as programs_lib
@@ -152,13 +153,16 @@ def load_spec(run_dir: os.PathLike | str) -> RunSpec:
   return RunSpec(algo=algo, env=env, agent=agent, options={**RUN_OPTIONS, **data["run"]})
 
 
-def eval_schedule(spec: RunSpec) -> tuple[int, int]:
-  """Episodes and seed of the evaluations during training: the agent config's `eval_episodes`
-  and `eval_seed` (TASK_SPEC's 256 episodes from its fixed seed by default), or the run option
-  `eval_episodes` (`--eval-episodes`) where it is set."""
-  agent = spec.agent
-  episodes, seed = agent.eval_episodes, agent.eval_seed  # every agent's (agents.base.RunConfig)
-  return int(spec.options.get("eval_episodes") or episodes), int(seed)
+def eval_schedule(spec: RunSpec) -> tuple[int, int, int]:
+  """Episodes, seed and screen of the evaluations during training: the agent config's
+  `eval_episodes`, `eval_seed` and `eval_screen` (TASK_SPEC's 256 episodes from its fixed seed,
+  unscreened, by default), with the run option `eval_episodes` (`--eval-episodes`) where it is
+  set (a screen that is not a divisor of those episodes below them is dropped)."""
+  agent = spec.agent  # every agent's fields (agents.base.RunConfig)
+  episodes = int(spec.options.get("eval_episodes") or agent.eval_episodes)
+  screen = int(agent.eval_screen)
+  screen = screen if screen and screen < episodes and episodes % screen == 0 else 0
+  return episodes, int(agent.eval_seed), screen
 
 
 # --------------------------------------------------------------------------------------------
@@ -223,16 +227,20 @@ class Setup:
     """`build()`'s function, built once per `key` for these envs and trainer (`kept_program`)."""
     return kept_program(self.programs, key, build)
 
-  def evaluate_fn(self, episodes: int, seed: int) -> Callable[[Any], Any]:
+  def evaluate_fn(self, episodes: int, seed: int, screen: int = 0) -> Callable[[Any], Any]:
     """TASK_SPEC's evaluation of the policy parameters during training
     (`loop.task_spec_evaluation`, every member at once for a population), on `episodes`
-    episodes from `seed`."""
+    episodes from `seed`, screened by the first `screen` of them (not in a population: under
+    `vmap` every member's blocks would run while any member's screen passes)."""
+    screen = screen if self.members is None else 0
+    target = base.screen_target(self.trainer.config)
+
     def build():
       fn = loop.task_spec_evaluation(self.eval_env, self.trainer.make_policy, episodes, seed,
-                                     self.trainer.policy_env)
+                                     self.trainer.policy_env, screen=screen, target=target)
       # A population: every member on the same episodes, in one program.
       return fn if self.members is None else population.vmap_evaluation(fn)
-    return self.program(("evaluate", episodes, seed), build)
+    return self.program(("evaluate", episodes, seed, screen, target), build)
 
   def policy_params(self, state: Any) -> Any:
     return self.trainer.policy_params(state)
@@ -578,8 +586,8 @@ class TrainSession:
              t_start: float) -> int:
     spec = self.spec
     ckpt_every = spec.options.get("checkpoint_every")
-    episodes, seed = eval_schedule(spec)
-    evaluate_fn = setup.evaluate_fn(episodes, seed)
+    episodes, seed, screen = eval_schedule(spec)
+    evaluate_fn = setup.evaluate_fn(episodes, seed, screen)
     reporter = Reporter(self.console, spec.agent.num_timesteps, steps)
     writer = None
     saved = {"chunk": chunk, "metrics_size": runs.metrics_size(run_dir)}

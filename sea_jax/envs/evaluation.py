@@ -11,6 +11,7 @@ Brax-style `policy(obs, rng) -> (action, extras)`.
 
 from __future__ import annotations
 
+import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -78,8 +79,37 @@ class EvalResult(NamedTuple):
 
 
 def evaluation_keys(num_episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) -> jax.Array:
-  """The reset keys of the evaluation episodes, `[num_episodes, 2]`."""
+  """The reset keys of the evaluation episodes, `[num_episodes, 2]`; the first `n` keys of any
+  number of episodes are `evaluation_keys(n, seed)` (JAX's partitionable Threefry splits each
+  key from its index alone)."""
   return jax.random.split(jax.random.PRNGKey(seed), num_episodes)
+
+
+def concatenate(first: EvalResult, second: EvalResult) -> EvalResult:
+  """The episodes of `first`, then those of `second` (jittable)."""
+  return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, second)
+
+
+SCREEN_EPISODES = 64
+"""The screen of `sea-jax train`'s evaluations and of the time-to-solve benchmark (`agents.base.
+RunConfig.eval_screen`): the first 64 of TASK_SPEC's 256 episodes, one of four blocks."""
+SCREEN_Z = 3.0
+"""Standard deviations of margin in `screen_threshold`."""
+
+
+def screen_threshold(target: float, episodes: int, z: float = SCREEN_Z) -> float:
+  """The success rate a screen of `episodes` episodes must reach for the whole evaluation to go
+  on, given the rate `target` that the whole evaluation is held to (TASK_SPEC: 0.9): `target`
+  less `z` binomial standard deviations of a policy that succeeds at exactly `target`,
+  `target - z sqrt(target (1 - target) / episodes)` (at 0.9 and 64 episodes: 0.7875, so 51 of
+  64 must succeed; at 1.0: 1.0, since one failure already misses it). The screen is a
+  statistical test, not a proof: a policy that succeeds on exactly `target` of the task's
+  episodes fails a screen of 64 with probability 0.38% at 0.9 (the binomial tail,
+  P[X <= 50 | 64, 0.9]; z = 3 is 0.13% as a Gaussian tail), and is screened again at the next
+  evaluation; a screened-out evaluation
+  reports only its screen's episodes, which never meet `target`, so it never counts as
+  solved."""
+  return max(0.0, float(target) - z * math.sqrt(float(target) * (1.0 - float(target)) / episodes))
 
 
 def evaluate(env, policy_fn: PolicyFn, num_episodes: int = EVAL_EPISODES,
@@ -96,7 +126,14 @@ def evaluate(env, policy_fn: PolicyFn, num_episodes: int = EVAL_EPISODES,
     num_episodes: episodes, each with its own start and goal.
     seed: evaluation seed.
   """
-  keys = evaluation_keys(num_episodes, seed)
+  return evaluate_keys(env, policy_fn, evaluation_keys(num_episodes, seed))
+
+
+def evaluate_keys(env, policy_fn: PolicyFn, keys: jax.Array) -> EvalResult:
+  """`evaluate` of the episodes whose reset keys are `keys` (`[E, 2]`, e.g. a slice of
+  `evaluation_keys`: episode `i` of an evaluation is the same episode in every evaluation
+  with more than `i` episodes from the same seed)."""
+  num_episodes = keys.shape[0]
   state = jax.vmap(env.reset)(keys)
   act_keys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
 
