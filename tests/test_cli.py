@@ -683,3 +683,18 @@ def test_training_evaluations_follow_the_agent_configs_screen():
   assert session.eval_schedule(more) == (512, evaluation.EVAL_SEED, 32)
   plain = dataclasses.replace(spec, agent=ppo.PPOConfig())
   assert session.eval_schedule(plain) == (256, evaluation.EVAL_SEED, 0)
+
+
+@pytest.mark.parametrize("interval, kept", [(3600.0, [0, 1, 4]), (0.0, [1, 2, 3, 4])])
+def test_without_checkpoint_every_a_run_checkpoints_with_evaluations_at_most_once_a_minute(
+    interval, kept, tmp_path, monkeypatch, capsys):
+  # An evaluation after every chunk (4 chunks; the run's start is checkpoint 0): with the interval
+  # not yet passed, only the first evaluation's checkpoint and the last chunk's; with every
+  # evaluation allowed, one per chunk (the 4 newest kept).
+  monkeypatch.setattr(session, "CHECKPOINT_INTERVAL_S", interval)
+  argv = [a if a != "2" or DDPG[i - 1] != "--ddpg.eval-every" else "1" for i, a in enumerate(DDPG)]
+  code, _, err = _run([*argv, "--runs-dir", tmp_path, "--name", "r", "--keep-checkpoints", 4],
+                      capsys)
+  assert code == 0, err
+  assert sorted(int(p.name) for p in (tmp_path / "r" / runs.CHECKPOINT_DIR).iterdir()
+                if p.name.isdigit()) == kept

@@ -133,8 +133,9 @@ class TrainOptions:
   name: Optional[str] = None
   """Name of the new run directory; None: `<YYYYmmdd-HHMMSS>-<algo>-<task>`."""
   checkpoint_every: Optional[int] = None
-  """Checkpoint after every this many chunks; None: with every evaluation. A checkpoint is also
-  written after the last chunk, on Ctrl-C and at --max-chunks."""
+  """Checkpoint after every this many chunks; None: with an evaluation, at most once a minute
+  (`session.CHECKPOINT_INTERVAL_S`). A checkpoint is also written after the last chunk, on
+  Ctrl-C and at --max-chunks."""
   keep_checkpoints: int = 2
   """Checkpoints to keep (the newest); an older one is removed only after a newer is complete."""
   eval_episodes: Optional[int] = None

@@ -57,6 +57,10 @@ EXIT_INTERRUPTED = 130
 """Exit code of a session stopped by Ctrl-C (128 + SIGINT, the shell's convention); a session
 stopped by `max_chunks` did what it was asked and exits with 0."""
 PROFILE_FILE = "profile.json"
+CHECKPOINT_INTERVAL_S = 60.0
+"""Without `--checkpoint-every`, a run checkpoints with an evaluation at most once per this many
+seconds (and after its last chunk, on Ctrl-C and at `--max-chunks`): a kill -9 loses at most
+about this much training."""
 """`sea-jax train --profile`'s output in the run directory (`agents.profiling.breakdown`)."""
 RUN_OPTIONS = {"checkpoint_every": None, "keep_checkpoints": 2, "eval_episodes": None,
                "tensorboard": False, "seeds": None, "sweep": None}
@@ -639,7 +643,12 @@ class TrainSession:
       return False
 
     def should_save(p: loop.Progress) -> bool:
-      return p.evaluated if ckpt_every is None else p.chunk % ckpt_every == 0
+      if ckpt_every is not None:
+        return p.chunk % ckpt_every == 0
+      # With an evaluation, at most once per CHECKPOINT_INTERVAL_S (a DDPG `seed` run evaluates
+      # after every chunk, and each checkpoint holds its 145 MB replay buffer).
+      last = saved.get("time")
+      return p.evaluated and (last is None or time.monotonic() - last >= CHECKPOINT_INTERVAL_S)
 
     def save(state: Any, p: loop.Progress) -> None:
       meta = {"chunk": p.chunk, "env_steps": p.env_steps,
@@ -650,6 +659,7 @@ class TrainSession:
         meta["best_member"] = track.get("best_member")
       ckpts.save(p.chunk, state, meta)
       saved["chunk"], saved["metrics_size"] = p.chunk, runs.metrics_size(run_dir)
+      saved["time"] = time.monotonic()
 
     hooks = loop.Hooks(on_chunk=on_chunk, should_stop=should_stop, should_save=should_save,
                        save=save, on_phase=reporter.phase)
