@@ -672,7 +672,7 @@ def main(argv: Optional[list[str]] = None) -> int:
   agents = parse_list(parser, "--agents", args.agents, AGENTS + OPTIONAL_AGENTS)
   tasks = parse_list(parser, "--tasks", args.tasks, TASKS)
   seeds = parse_seeds(parser, args.seeds)
-  if args.eval_screen not in (0, 1, 2, 4, 8, 16, 32, 64, 128):
+  if not (0 <= args.eval_screen < 256 and (args.eval_screen == 0 or 256 % args.eval_screen == 0)):
     parser.error(f"--eval-screen: got {args.eval_screen}, must be 0 (off) or a divisor of the "
                  "256 episodes below them (1, 2, 4, ..., 128)")
   if not 0 <= args.eval_share < 1:

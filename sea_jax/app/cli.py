@@ -504,7 +504,7 @@ def _default_agent_config(algo: str, action_mode: Optional[str] = None):
   (`ddpg.SEA_SETTINGS`) where it has them, in torque mode its `TORQUE_SETTINGS` over them
   (`ppo.TORQUE_SETTINGS`), and a run that stops once it solves the task (TASK_SPEC's 90%), so
   that a plain `sea-jax train` ends when it has a controller, with evaluations screened by
-  their first `evaluation.SCREEN_EPISODES` episodes (a far-off policy costs a quarter of an
+  their first `evaluation.SCREEN_EPISODES` episodes (a far-off policy costs about a third of an
   evaluation)."""
   from sea_jax.envs import evaluation
   module, config_cls = _algo_module(algo)

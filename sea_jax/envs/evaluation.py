@@ -85,11 +85,6 @@ def evaluation_keys(num_episodes: int = EVAL_EPISODES, seed: int = EVAL_SEED) ->
   return jax.random.split(jax.random.PRNGKey(seed), num_episodes)
 
 
-def concatenate(first: EvalResult, second: EvalResult) -> EvalResult:
-  """The episodes of `first`, then those of `second` (jittable)."""
-  return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, second)
-
-
 SCREEN_EPISODES = 64
 """The screen of `sea-jax train`'s evaluations and of the time-to-solve benchmark (`agents.base.
 RunConfig.eval_screen`): the first 64 of TASK_SPEC's 256 episodes, one of four blocks."""
@@ -106,9 +101,8 @@ def screen_threshold(target: float, episodes: int, z: float = SCREEN_Z) -> float
   statistical test, not a proof: a policy that succeeds on exactly `target` of the task's
   episodes fails a screen of 64 with probability 0.38% at 0.9 (the binomial tail,
   P[X <= 50 | 64, 0.9]; z = 3 is 0.13% as a Gaussian tail), and is screened again at the next
-  evaluation; a screened-out evaluation
-  reports only its screen's episodes, which never meet `target`, so it never counts as
-  solved."""
+  evaluation; a screened-out evaluation reports only its screen's episodes, which never meet
+  `target`, so it never counts as solved."""
   return max(0.0, float(target) - z * math.sqrt(float(target) * (1.0 - float(target)) / episodes))
 
 
