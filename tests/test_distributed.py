@@ -21,7 +21,7 @@ _PPO_WORKER = textwrap.dedent("""
                                  process_id=int(sys.argv[1]))
     import numpy as np
     from sea_jax.envs import env as env_lib
-    from sea_jax.agents import parallel, ppo
+    from sea_jax.agents import loop, parallel, ppo
     parallel.connect_processes()  # before the compilations, which may take the processes unequally long
     assert jax.device_count() == 2, jax.devices()
     env = env_lib.SeaEnv(env_lib.EnvConfig(episode_length=6))
@@ -34,10 +34,18 @@ _PPO_WORKER = textwrap.dedent("""
                            iterations_per_chunk=2, policy_hidden_sizes=(16,),
                            value_hidden_sizes=(16,), eval_episodes=4)
     trainer = ppo.make_trainer(config, env, eval_env=env)
-    state = jax.jit(trainer.init)(np.asarray(jax.random.PRNGKey(0)))
+    # The host loop lowers the chunk on the state's shapes, before the state exists ...
+    state, _ = loop.run_chunks(trainer, eval_at_start=False,
+                               hooks=loop.Hooks(should_stop=lambda p: p.session_chunks >= 2))
+    # ... and computes bitwise what the chunk lowered on the state itself does.
+    same = jax.jit(trainer.init)(np.asarray(jax.random.PRNGKey(0)))
     chunk = jax.jit(trainer.chunk)
     for _ in range(2):
-      state, metrics = chunk(state)
+      same, metrics = chunk(same)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(same)):
+      assert a.sharding.is_equivalent_to(b.sharding, a.ndim), (a.sharding, b.sharding)
+      for x, y in zip(a.addressable_shards, b.addressable_shards):
+        np.testing.assert_array_equal(np.asarray(x.data), np.asarray(y.data))
     # Every device (in every process) holds the same replicated parameters ...
     for leaf in jax.tree.leaves((state.params, state.opt_state, state.normalizer)):
       shards = [np.asarray(s.data) for s in leaf.addressable_shards]

@@ -115,6 +115,89 @@ def test_an_evaluation_that_fails_to_trace_is_raised_once_the_chunk_has_compiled
   assert chunk_done == [True]
 
 
+def _recording_chunk_lowering(monkeypatch, chunk_lowered: threading.Event):
+  """`lower_program` that sets `chunk_lowered` once the chunk has been traced and lowered."""
+  lower = loop.programs_lib.lower_program
+
+  def recording(name, fn, args, donate_argnums=(), cache=None):
+    finish = lower(name, fn, args, donate_argnums, cache)
+    if name == "chunk":
+      chunk_lowered.set()
+    return finish
+  monkeypatch.setattr(loop.programs_lib, "lower_program", recording)
+
+
+def test_the_initial_state_compiles_while_the_chunk_is_lowered(monkeypatch):
+  """With no state, the initial state's program is lowered first and compiled in a thread
+  while the chunk is traced and lowered on its shapes: its compile here waits until the chunk
+  has been lowered, which a loop that made the state before lowering the chunk would never see
+  (10 s, then fail). The run is the same as one from that state."""
+  chunk_lowered = threading.Event()
+  _recording_chunk_lowering(monkeypatch, chunk_lowered)
+  lower_jit = loop.programs_lib.lower_jit
+  seen = []
+
+  class Lowered:
+    def __init__(self, lowered):
+      self._lowered, self.out_info = lowered, lowered.out_info
+
+    def compile(self):
+      seen.append(chunk_lowered.wait(10))
+      return self._lowered.compile()
+
+  lowered_count = []
+
+  def first_recorded(fn, args, donate_argnums=()):  # the first program lowered: the state's
+    lowered_count.append(1)
+    lowered = lower_jit(fn, args, donate_argnums)
+    return Lowered(lowered) if len(lowered_count) == 1 else lowered
+
+  monkeypatch.setattr(loop.programs_lib, "lower_jit", first_recorded)
+  trainer = toy_trainer(ToyConfig(num_timesteps=20, work=3))
+  state, metrics = loop.run_chunks(trainer)
+  assert seen == [True] and int(state["steps"]) == 20
+  again, _ = loop.run_chunks(trainer, state=jax.jit(trainer.init)(None))
+  np.testing.assert_array_equal(np.asarray(state["w"]), np.asarray(again["w"]))
+
+
+def test_an_initial_state_that_fails_to_compile_is_raised_once_the_chunk_has_compiled(
+    monkeypatch):
+  """The error of the initial state's compile (in its thread) reaches the caller after the
+  chunk's compile, running in another thread, has finished."""
+  lower, lower_jit = loop.programs_lib.lower_program, loop.programs_lib.lower_jit
+  chunk_done = []
+
+  def recording(name, fn, args, donate_argnums=(), cache=None):
+    finish = lower(name, fn, args, donate_argnums, cache)
+
+    def slow_finish():
+      time.sleep(0.3)
+      compiled = finish()
+      chunk_done.append(True)
+      return compiled
+    return slow_finish
+
+  class Failing:
+    def __init__(self, lowered):
+      self.out_info = lowered.out_info
+
+    def compile(self):
+      raise RuntimeError("no initial state here")
+
+  lowered_count = []
+
+  def failing_first(fn, args, donate_argnums=()):  # the first program lowered: the state's
+    lowered_count.append(1)
+    lowered = lower_jit(fn, args, donate_argnums)
+    return Failing(lowered) if len(lowered_count) == 1 else lowered
+
+  monkeypatch.setattr(loop.programs_lib, "lower_program", recording)
+  monkeypatch.setattr(loop.programs_lib, "lower_jit", failing_first)
+  with pytest.raises(RuntimeError, match="no initial state here"):
+    loop.run_chunks(toy_trainer(ToyConfig(num_timesteps=20)))
+  assert chunk_done == [True]
+
+
 def test_stops_after_the_first_evaluation_that_solves():
   steps = []
   state, metrics = loop.run_chunks(

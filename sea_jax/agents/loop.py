@@ -338,6 +338,37 @@ class Background:
     return self._value
 
 
+class _PendingState(NamedTuple):
+  """A state whose shapes are known before the state itself: `run_chunks` lowers the chunk on
+  `abstract` (`_abstract`), then calls `resolve()` while XLA compiles the chunk; `wait()` (where
+  not None) waits for work of `resolve`'s already running in a thread, when the loop fails
+  before calling it (a process that exits while XLA compiles in a thread aborts)."""
+
+  abstract: Any
+  resolve: Callable[[], Any]
+  wait: Optional[Callable[[], None]] = None
+
+
+def _abstract(tree: Any) -> Any:
+  """`tree`'s leaves as `jax.ShapeDtypeStruct`s of their shapes and dtypes (weak types kept),
+  without their shardings: what `run_chunks` lowers a chunk on, so that a new run (whose state
+  is not computed yet) and a resumed one lower the same program (one key in a `ProgramCache`).
+  The shardings come from the chunk itself (its `shard_map`'s specs)."""
+  def leaf(x):
+    t = jax.typeof(x) if isinstance(x, jax.Array) else x
+    return jax.ShapeDtypeStruct(t.shape, t.dtype, weak_type=getattr(t, "weak_type", False))
+  return jax.tree.map(leaf, tree)
+
+
+def _pending_init(trainer: Trainer, rng: Any) -> _PendingState:
+  """`trainer.init(rng)`, traced and lowered now, compiled by XLA in a thread (beside the
+  chunk's tracing and lowering), run by `resolve`."""
+  lowered = programs_lib.lower_jit(trainer.init, (rng,))
+  compiled = Background(lowered.compile)
+  return _PendingState(abstract=_abstract(lowered.out_info),
+                      resolve=lambda: compiled.result()(rng), wait=compiled.wait)
+
+
 def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
                progress_fn: Optional[ProgressFn] = None, start: Optional[float] = None, *,
                hooks: Optional[Hooks] = None, state: Any = None, first_chunk: int = 0,
@@ -355,11 +386,12 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
   checkpoints, its metrics log and Ctrl-C through `hooks`; `benchmarks/time_to_solve.py` its
   timed evaluations.
 
-  The chunk and the evaluation are traced and lowered one after the other, each then compiled
-  by XLA in a background thread, side by side (the evaluation is waited for when first
-  needed). Every wait of the host (compilations, chunks, evaluations) is in short sleeps
-  (`wait_ready`), so a `KeyboardInterrupt` from a signal handler leaves the loop within
-  `POLL_S` even while a compiled chunk runs.
+  The initial state's program (with `state=None`), the chunk and the evaluation are traced and
+  lowered one after the other, each then compiled by XLA in a background thread, side by side:
+  the chunk is lowered on the state's shapes (`_abstract`), before the state exists, and
+  the evaluation is waited for when first needed. Every wait of the host (compilations,
+  chunks, evaluations) is in short sleeps (`wait_ready`), so a `KeyboardInterrupt` from a
+  signal handler leaves the loop within `POLL_S` even while a compiled chunk runs.
 
   Args:
     trainer: any agent's `Trainer`.
@@ -370,7 +402,8 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
     start: `time.monotonic()` at the start of the run (default: now).
     hooks: the caller's additions (`Hooks`).
     state: a `TrainState` to continue from (e.g. restored from a checkpoint, with the strong
-      dtypes of `parallel.strip_weak_types`); default `trainer.init(rng)`. It counts as saved.
+      dtypes of `parallel.strip_weak_types`); default `trainer.init(rng)`, compiled beside the
+      chunk's tracing and lowering. It counts as saved.
     first_chunk: chunks already done in `state`.
     evaluate_fn: `evaluate_fn(params) -> metrics` (jittable) in place of
       `trainer.evaluate_params`, e.g. `task_spec_evaluation` with other episodes.
@@ -392,19 +425,28 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
   parallel.connect_processes()
   if state is None:
     rng = np.asarray(jax.random.PRNGKey(config.seed) if rng is None else rng)  # same everywhere
-    state = jax.jit(trainer.init)(rng)
+    pending = _pending_init(trainer, rng)
+  else:
+    pending = _PendingState(abstract=_abstract(state), resolve=lambda s=state: s)
   phase("compile")
-  example_params = trainer.policy_params(state)  # host copies: `state` is donated to the chunk
-  # The chunk's XLA compile (most of a cold compile) runs in a thread while this one traces and
-  # lowers the evaluation; then both compile side by side on the cores.
+  # The chunk's XLA compile (most of a cold compile) runs in a thread while this one computes
+  # the state (the initial state's own compile runs beside the chunk's lowering) and traces and
+  # lowers the evaluation; then they compile side by side on the cores.
   t0 = time.monotonic()
-  chunk_compile = Background(programs_lib.lower_program(
-      "chunk", trainer.chunk, (state,), donate_argnums=(0,), cache=programs))
-  t_eval = time.monotonic()
   try:
+    chunk_compile = Background(programs_lib.lower_program(
+        "chunk", trainer.chunk, (pending.abstract,), donate_argnums=(0,), cache=programs))
+  except BaseException:
+    if pending.wait is not None:  # e.g. the initial state's compile in a thread
+      pending.wait()
+    raise
+  try:
+    state = pending.resolve()
+    example_params = trainer.policy_params(state)  # host copies: `state` is donated to the chunk
+    t_eval = time.monotonic()
     finish_eval = programs_lib.lower_program(
         "evaluate", evaluate_fn or trainer.evaluate_params, (example_params,), cache=programs)
-  except Exception:
+  except BaseException:
     chunk_compile.wait()  # a process that exits while XLA compiles in a thread aborts
     raise
   eval_compile = Background(lambda: (finish_eval(), time.monotonic() - t_eval))

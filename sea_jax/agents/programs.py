@@ -289,6 +289,14 @@ functions with closed-over constants traced side by side did not fail). XLA's co
 `finish()` runs, are safe side by side."""
 
 
+def lower_jit(fn: Callable[..., Any], args: Sequence[Any],
+              donate_argnums: Sequence[int] = ()) -> Any:
+  """`jax.jit(fn, donate_argnums=...).lower(*args)` (a `jax.stages.Lowered`), taking turns with
+  the tracing of other threads (`_TRACING`)."""
+  with _TRACING:
+    return jax.jit(fn, donate_argnums=tuple(donate_argnums)).lower(*args)
+
+
 def lower_program(name: str, fn: Callable[..., Any], args: Sequence[Any],
                   donate_argnums: Sequence[int] = (),
                   cache: Optional[ProgramCache] = None) -> Callable[[], Callable[..., Any]]:
@@ -299,9 +307,7 @@ def lower_program(name: str, fn: Callable[..., Any], args: Sequence[Any],
   if cache is not None:
     return cache.lower(name, fn, args, donate_argnums)
   del name
-  with _TRACING:
-    lowered = jax.jit(fn, donate_argnums=tuple(donate_argnums)).lower(*args)
-  return lowered.compile
+  return lower_jit(fn, args, donate_argnums).compile
 
 
 def compile_program(name: str, fn: Callable[..., Any], args: Sequence[Any],
