@@ -12,6 +12,7 @@ import pathlib
 import socket
 import subprocess
 import sys
+import time
 
 
 def cache_env() -> dict[str, str]:
@@ -123,18 +124,29 @@ def run_two_processes(code: str, out_dir: pathlib.Path, timeout: float) -> list[
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
   outs = [out_dir / f"p{i}.npy" for i in range(2)]
-  procs = [subprocess.Popen([sys.executable, "-c", worker_code(code), str(i), str(port)],
-                            env=worker_env(outs[i], 1), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-           for i in range(2)]
+  # Each process writes its output to a file, not a pipe: a pipe that is not read while the
+  # other process is waited for fills up (64 KiB of XLA's log lines), and the process blocked
+  # writing to it blocks the other one in their next collective.
+  logs = [out_dir / f"p{i}.log" for i in range(2)]
+  files = [open(log, "w") for log in logs]
   try:
-    logs = [p.communicate(timeout=timeout)[0] for p in procs]
+    procs = [subprocess.Popen([sys.executable, "-c", worker_code(code), str(i), str(port)],
+                              env=worker_env(outs[i], 1), stdout=files[i],
+                              stderr=subprocess.STDOUT, text=True)
+             for i in range(2)]
+    try:
+      deadline = time.monotonic() + timeout
+      for p in procs:
+        p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+    finally:
+      for p in procs:
+        if p.poll() is None:
+          p.kill()
   finally:
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
+    for f in files:
+      f.close()
   for p, log in zip(procs, logs):
-    assert p.returncode == 0, log[-4000:]
+    assert p.returncode == 0, log.read_text()[-4000:]
   return outs
 
 
