@@ -242,6 +242,26 @@ def test_resumes_from_a_state_and_counts_on():
   assert int(state["steps"]) == 50
 
 
+def test_a_given_state_is_what_the_chunk_is_lowered_on(monkeypatch):
+  """A state that is given (a resume) is lowered on itself, shardings included: `jax.export`
+  (a `ProgramCache`) needs them on several devices, where it refused the chunk lowered on
+  shapes alone and the run then traced the chunk at every start."""
+  lower = loop.programs_lib.lower_program
+  lowered_on = {}
+
+  def recording(name, fn, args, donate_argnums=(), cache=None):
+    lowered_on[name] = args
+    return lower(name, fn, args, donate_argnums, cache)
+
+  monkeypatch.setattr(loop.programs_lib, "lower_program", recording)
+  trainer = toy_trainer(ToyConfig(num_timesteps=20, eval_every=0))
+  start = jax.jit(trainer.init)(None)
+  loop.run_chunks(trainer, state=start)
+  (state,) = lowered_on["chunk"]
+  assert all(isinstance(x, jax.Array) for x in jax.tree.leaves(state))
+  assert state["w"].sharding == start["w"].sharding
+
+
 def test_ctrl_c_inside_a_running_chunk_leaves_the_loop_at_once():
   class Abort(Exception):
     pass

@@ -340,7 +340,8 @@ class Background:
 
 class _PendingState(NamedTuple):
   """A state whose shapes are known before the state itself: `run_chunks` lowers the chunk on
-  `abstract` (`_abstract`), then calls `resolve()` while XLA compiles the chunk; `wait()` (where
+  `abstract` (its shapes, `_abstract`, or the state itself), then calls `resolve()` while XLA
+  compiles the chunk; `wait()` (where
   not None) waits for work of `resolve`'s already running in a thread, when the loop fails
   before calling it (a process that exits while XLA compiles in a thread aborts)."""
 
@@ -351,13 +352,11 @@ class _PendingState(NamedTuple):
 
 def _abstract(tree: Any) -> Any:
   """`tree`'s leaves as `jax.ShapeDtypeStruct`s of their shapes and dtypes (weak types kept),
-  without their shardings: what `run_chunks` lowers a chunk on, so that a new run (whose state
-  is not computed yet) and a resumed one lower the same program (one key in a `ProgramCache`).
-  The shardings come from the chunk itself (its `shard_map`'s specs)."""
-  def leaf(x):
-    t = jax.typeof(x) if isinstance(x, jax.Array) else x
-    return jax.ShapeDtypeStruct(t.shape, t.dtype, weak_type=getattr(t, "weak_type", False))
-  return jax.tree.map(leaf, tree)
+  without shardings: what `run_chunks` lowers a chunk on before its initial state exists (the
+  chunk's `shard_map` gives the shardings; where `jax.export` needs them, as on several
+  devices, a `ProgramCache` then compiles the chunk without its file)."""
+  return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type),
+                      tree)
 
 
 def _pending_init(trainer: Trainer, rng: Any) -> _PendingState:
@@ -388,8 +387,8 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
 
   The initial state's program (with `state=None`), the chunk and the evaluation are traced and
   lowered one after the other, each then compiled by XLA in a background thread, side by side:
-  the chunk is lowered on the state's shapes (`_abstract`), before the state exists, and
-  the evaluation is waited for when first needed. Every wait of the host (compilations,
+  without a state, the chunk is lowered on the initial state's shapes (`_abstract`) before
+  that state exists, and the evaluation is waited for when first needed. Every wait of the host (compilations,
   chunks, evaluations) is in short sleeps (`wait_ready`), so a `KeyboardInterrupt` from a
   signal handler leaves the loop within `POLL_S` even while a compiled chunk runs.
 
@@ -427,7 +426,7 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
     rng = np.asarray(jax.random.PRNGKey(config.seed) if rng is None else rng)  # same everywhere
     pending = _pending_init(trainer, rng)
   else:
-    pending = _PendingState(abstract=_abstract(state), resolve=lambda s=state: s)
+    pending = _PendingState(abstract=state, resolve=lambda s=state: s)  # its own shardings
   phase("compile")
   # The chunk's XLA compile (most of a cold compile) runs in a thread while this one computes
   # the state (the initial state's own compile runs beside the chunk's lowering) and traces and
