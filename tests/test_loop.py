@@ -89,12 +89,11 @@ def test_the_evaluation_is_lowered_while_the_chunk_compiles(monkeypatch):
   assert metrics["eval/episode_success"] == 0.5 and metrics["compile/eval_s"] > 0
 
 
-def test_an_evaluation_that_fails_to_trace_is_raised_once_the_chunk_has_compiled(monkeypatch):
-  """The error of the evaluation's tracing reaches the caller, but only after the chunk's
-  compile, running in a thread, has finished (a process that exits while XLA compiles in a
-  thread aborts)."""
+def _slow_compiles(monkeypatch) -> list:
+  """`lower_program` whose XLA compiles take 0.3 s longer; returns the list that each compile
+  appends True to once it has finished."""
   lower = loop.programs_lib.lower_program
-  chunk_done = []
+  done = []
 
   def recording(name, fn, args, donate_argnums=(), cache=None):
     finish = lower(name, fn, args, donate_argnums, cache)
@@ -102,14 +101,35 @@ def test_an_evaluation_that_fails_to_trace_is_raised_once_the_chunk_has_compiled
     def slow_finish():
       time.sleep(0.3)
       compiled = finish()
-      chunk_done.append(True)
+      done.append(True)
       return compiled
     return slow_finish
+
+  monkeypatch.setattr(loop.programs_lib, "lower_program", recording)
+  return done
+
+
+def _wrap_first_lowering(monkeypatch, wrap) -> None:
+  """`lower_jit` whose first result (the initial state's lowered program) is `wrap(lowered)`."""
+  lower_jit = loop.programs_lib.lower_jit
+  count = []
+
+  def first_wrapped(fn, args, donate_argnums=()):
+    count.append(1)
+    lowered = lower_jit(fn, args, donate_argnums)
+    return wrap(lowered) if len(count) == 1 else lowered
+  monkeypatch.setattr(loop.programs_lib, "lower_jit", first_wrapped)
+
+
+def test_an_evaluation_that_fails_to_trace_is_raised_once_the_chunk_has_compiled(monkeypatch):
+  """The error of the evaluation's tracing reaches the caller, but only after the chunk's
+  compile, running in a thread, has finished (a process that exits while XLA compiles in a
+  thread aborts)."""
+  chunk_done = _slow_compiles(monkeypatch)
 
   def broken(params):
     raise ValueError("no evaluation here")
 
-  monkeypatch.setattr(loop.programs_lib, "lower_program", recording)
   with pytest.raises(ValueError, match="no evaluation here"):
     loop.run_chunks(toy_trainer(ToyConfig(num_timesteps=20)), evaluate_fn=broken)
   assert chunk_done == [True]
@@ -134,7 +154,6 @@ def test_the_initial_state_compiles_while_the_chunk_is_lowered(monkeypatch):
   (10 s, then fail). The run is the same as one from that state."""
   chunk_lowered = threading.Event()
   _recording_chunk_lowering(monkeypatch, chunk_lowered)
-  lower_jit = loop.programs_lib.lower_jit
   seen = []
 
   class Lowered:
@@ -145,14 +164,7 @@ def test_the_initial_state_compiles_while_the_chunk_is_lowered(monkeypatch):
       seen.append(chunk_lowered.wait(10))
       return self._lowered.compile()
 
-  lowered_count = []
-
-  def first_recorded(fn, args, donate_argnums=()):  # the first program lowered: the state's
-    lowered_count.append(1)
-    lowered = lower_jit(fn, args, donate_argnums)
-    return Lowered(lowered) if len(lowered_count) == 1 else lowered
-
-  monkeypatch.setattr(loop.programs_lib, "lower_jit", first_recorded)
+  _wrap_first_lowering(monkeypatch, Lowered)
   trainer = toy_trainer(ToyConfig(num_timesteps=20, work=3))
   state, metrics = loop.run_chunks(trainer)
   assert seen == [True] and int(state["steps"]) == 20
@@ -164,18 +176,7 @@ def test_an_initial_state_that_fails_to_compile_is_raised_once_the_chunk_has_com
     monkeypatch):
   """The error of the initial state's compile (in its thread) reaches the caller after the
   chunk's compile, running in another thread, has finished."""
-  lower, lower_jit = loop.programs_lib.lower_program, loop.programs_lib.lower_jit
-  chunk_done = []
-
-  def recording(name, fn, args, donate_argnums=(), cache=None):
-    finish = lower(name, fn, args, donate_argnums, cache)
-
-    def slow_finish():
-      time.sleep(0.3)
-      compiled = finish()
-      chunk_done.append(True)
-      return compiled
-    return slow_finish
+  chunk_done = _slow_compiles(monkeypatch)
 
   class Failing:
     def __init__(self, lowered):
@@ -184,15 +185,7 @@ def test_an_initial_state_that_fails_to_compile_is_raised_once_the_chunk_has_com
     def compile(self):
       raise RuntimeError("no initial state here")
 
-  lowered_count = []
-
-  def failing_first(fn, args, donate_argnums=()):  # the first program lowered: the state's
-    lowered_count.append(1)
-    lowered = lower_jit(fn, args, donate_argnums)
-    return Failing(lowered) if len(lowered_count) == 1 else lowered
-
-  monkeypatch.setattr(loop.programs_lib, "lower_program", recording)
-  monkeypatch.setattr(loop.programs_lib, "lower_jit", failing_first)
+  _wrap_first_lowering(monkeypatch, Failing)
   with pytest.raises(RuntimeError, match="no initial state here"):
     loop.run_chunks(toy_trainer(ToyConfig(num_timesteps=20)))
   assert chunk_done == [True]
