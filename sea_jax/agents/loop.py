@@ -341,9 +341,9 @@ class Background:
 class _PendingState(NamedTuple):
   """A state whose shapes are known before the state itself: `run_chunks` lowers the chunk on
   `abstract` (its shapes, `_abstract`, or the state itself), then calls `resolve()` while XLA
-  compiles the chunk; `wait()` (where
-  not None) waits for work of `resolve`'s already running in a thread, when the loop fails
-  before calling it (a process that exits while XLA compiles in a thread aborts)."""
+  compiles the chunk; `wait()` (where not None) waits for work of `resolve`'s already running
+  in a thread, when the loop fails before calling it (a process that exits while XLA compiles
+  in a thread aborts)."""
 
   abstract: Any
   resolve: Callable[[], Any]
@@ -388,9 +388,10 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
   The initial state's program (with `state=None`), the chunk and the evaluation are traced and
   lowered one after the other, each then compiled by XLA in a background thread, side by side:
   without a state, the chunk is lowered on the initial state's shapes (`_abstract`) before
-  that state exists, and the evaluation is waited for when first needed. Every wait of the host (compilations,
-  chunks, evaluations) is in short sleeps (`wait_ready`), so a `KeyboardInterrupt` from a
-  signal handler leaves the loop within `POLL_S` even while a compiled chunk runs.
+  that state exists, and the evaluation is waited for when first needed. Every wait of the
+  host (compilations, chunks, evaluations) is in short sleeps (`wait_ready`), so a
+  `KeyboardInterrupt` from a signal handler leaves the loop within `POLL_S` even while a
+  compiled chunk runs.
 
   Args:
     trainer: any agent's `Trainer`.
