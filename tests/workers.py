@@ -128,12 +128,10 @@ def run_two_processes(code: str, out_dir: pathlib.Path, timeout: float) -> list[
   # other process is waited for fills up (64 KiB of XLA's log lines), and the process blocked
   # writing to it blocks the other one in their next collective.
   logs = [out_dir / f"p{i}.log" for i in range(2)]
-  files = [open(log, "w") for log in logs]
-  try:
+  with open(logs[0], "w") as log0, open(logs[1], "w") as log1:
     procs = [subprocess.Popen([sys.executable, "-c", worker_code(code), str(i), str(port)],
-                              env=worker_env(outs[i], 1), stdout=files[i],
-                              stderr=subprocess.STDOUT, text=True)
-             for i in range(2)]
+                              env=worker_env(outs[i], 1), stdout=f, stderr=subprocess.STDOUT)
+             for i, f in enumerate((log0, log1))]
     try:
       deadline = time.monotonic() + timeout
       for p in procs:
@@ -142,9 +140,6 @@ def run_two_processes(code: str, out_dir: pathlib.Path, timeout: float) -> list[
       for p in procs:
         if p.poll() is None:
           p.kill()
-  finally:
-    for f in files:
-      f.close()
   for p, log in zip(procs, logs):
     assert p.returncode == 0, log.read_text()[-4000:]
   return outs

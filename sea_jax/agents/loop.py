@@ -340,12 +340,12 @@ class Background:
 
 class _PendingState(NamedTuple):
   """A state whose shapes are known before the state itself: `run_chunks` lowers the chunk on
-  `abstract` (its shapes, `_abstract`, or the state itself), then calls `resolve()` while XLA
+  `lower_on` (its shapes, `_abstract`, or the state itself), then calls `resolve()` while XLA
   compiles the chunk; `wait()` (where not None) waits for work of `resolve`'s already running
   in a thread, when the loop fails before calling it (a process that exits while XLA compiles
   in a thread aborts)."""
 
-  abstract: Any
+  lower_on: Any
   resolve: Callable[[], Any]
   wait: Optional[Callable[[], None]] = None
 
@@ -364,7 +364,7 @@ def _pending_init(trainer: Trainer, rng: Any) -> _PendingState:
   chunk's tracing and lowering), run by `resolve`."""
   lowered = programs_lib.lower_jit(trainer.init, (rng,))
   compiled = Background(lowered.compile)
-  return _PendingState(abstract=_abstract(lowered.out_info),
+  return _PendingState(lower_on=_abstract(lowered.out_info),
                       resolve=lambda: compiled.result()(rng), wait=compiled.wait)
 
 
@@ -427,7 +427,7 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
     rng = np.asarray(jax.random.PRNGKey(config.seed) if rng is None else rng)  # same everywhere
     pending = _pending_init(trainer, rng)
   else:
-    pending = _PendingState(abstract=state, resolve=lambda s=state: s)  # its own shardings
+    pending = _PendingState(lower_on=state, resolve=lambda s=state: s)  # its own shardings
   phase("compile")
   # The chunk's XLA compile (most of a cold compile) runs in a thread while this one computes
   # the state (the initial state's own compile runs beside the chunk's lowering) and traces and
@@ -435,7 +435,7 @@ def run_chunks(trainer: Trainer, rng: Optional[jax.Array] = None,
   t0 = time.monotonic()
   try:
     chunk_compile = Background(programs_lib.lower_program(
-        "chunk", trainer.chunk, (pending.abstract,), donate_argnums=(0,), cache=programs))
+        "chunk", trainer.chunk, (pending.lower_on,), donate_argnums=(0,), cache=programs))
   except BaseException:
     if pending.wait is not None:  # e.g. the initial state's compile in a thread
       pending.wait()
