@@ -44,6 +44,7 @@ def _run_chunks(trainer: ddpg.Trainer, num_chunks: int, seed: int = 0):
 @pytest.mark.parametrize("field, value", [
     ("num_envs", 0), ("tau", 0.0), ("tau", 1.5), ("discounting", 1.0),
     ("exploration_noise", "pink"), ("batch_size", 2_000_000), ("actor_hidden_sizes", [64]),
+    ("n_step", 0),
 ])
 def test_config_rejects_bad_values_naming_the_field(field, value):
   with pytest.raises(ValueError, match=field if field != "batch_size" else "replay_size"):
@@ -94,6 +95,69 @@ def test_ring_buffer_insert_is_in_place():
   state = insert(state, jnp.ones((64, 8)))
   assert state.data.unsafe_buffer_pointer() == before
   assert int(state.size) == 128
+
+
+def _vectorized_buffer(num_envs, capacity, steps, seed):
+  """A ring buffer that `num_envs` envs filled for `steps` steps, as a trainer does, with random
+  rewards and episode ends (a tenth terminated, a tenth truncated); `obs = (step, env)`."""
+  rng = np.random.default_rng(seed)
+  buf = replay.make_ring_buffer(capacity)
+  one = jnp.zeros(())
+  state = buf.init(ddpg.Transition(obs=jnp.zeros(2), action=jnp.zeros(1), reward=one,
+                                   discount=one, next_obs=jnp.zeros(2), last=one))
+  rows = {}
+  for t in range(steps):
+    end = rng.random(num_envs)
+    terminated, truncated = end < 0.1, (end >= 0.1) & (end < 0.2)
+    obs = np.stack([np.full(num_envs, t), np.arange(num_envs)], axis=1).astype(np.float32)
+    batch = ddpg.Transition(
+        obs=obs, action=np.zeros((num_envs, 1), np.float32),
+        reward=rng.normal(size=num_envs).astype(np.float32),
+        discount=np.where(terminated, 0.0, 1.0).astype(np.float32), next_obs=obs + [0.5, 0],
+        last=(terminated | truncated).astype(np.float32))
+    state = buf.insert(state, jax.tree.map(jnp.asarray, batch))
+    for e in range(num_envs):
+      rows[t, e] = jax.tree.map(lambda x: x[e], batch)
+  return state, rows
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_n_step_samples_match_the_episodes_they_come_from(n):
+  # 3 envs in 17 slots (not a multiple of 3: the rows of an env wrap at different offsets), 12
+  # steps: the oldest rows overwritten. Each sampled row is recomputed from the host's record of
+  # its env's transitions: rewards summed up to n, stopped after the episode's end and at the
+  # newest step; the bootstrap gamma^K d of the last summed transition and its next obs.
+  gamma, num_envs, steps = 0.9, 3, 12
+  state, rows = _vectorized_buffer(num_envs, 17, steps, seed=n)
+  out = jax.device_get(replay.sample_n_step(state, jax.random.PRNGKey(0), 400, n, num_envs,
+                                            gamma))
+  stored = {(int(t), int(e)) for t, e in np.asarray(state.data.obs)}
+  assert {(int(t), int(e)) for t, e in out.obs} == stored  # every stored row is drawn
+  summed = 0
+  for i, (t, e) in enumerate(out.obs.astype(int)):
+    ret, k = 0.0, 0
+    while True:
+      row = rows[t + k, e]
+      ret += gamma**k * row.reward
+      k += 1
+      if row.last or k == n or t + k == steps:
+        break
+    summed += k > 1
+    np.testing.assert_allclose(out.reward[i], ret, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(out.discount[i], gamma**k * row.discount, rtol=1e-6)
+    np.testing.assert_array_equal(out.next_obs[i], row.next_obs)
+  assert (summed > 100) == (n > 1)  # the test saw multi-step sums (and none for n = 1)
+
+
+def test_n_step_one_is_the_one_step_sample():
+  state, _ = _vectorized_buffer(4, 64, 10, seed=0)
+  key = jax.random.PRNGKey(1)
+  one = replay.sample_n_step(state, key, 32, 1, 4, 0.95)
+  plain = replay.make_ring_buffer(64).sample(state, key, 32)
+  np.testing.assert_array_equal(one.obs, plain.obs)
+  np.testing.assert_array_equal(one.reward, plain.reward)
+  np.testing.assert_array_equal(one.next_obs, plain.next_obs)
+  np.testing.assert_allclose(one.discount, 0.95 * plain.discount, rtol=1e-7)
 
 
 # --------------------------------------------------------------------------------- targets
@@ -205,6 +269,21 @@ def test_critic_bootstraps_through_truncation():
   _, metrics, _ = _run_chunks(trainer, 2)
   assert metrics[-1]["train/target"] == pytest.approx(2.0, abs=0.05)
   assert metrics[-1]["train/q"] == pytest.approx(2.0, abs=0.05)
+
+
+def test_n_step_critic_bootstraps_through_truncation():
+  # As above with 3-step targets: y = 1 + 0.5 + 0.25 + 0.125 Q' = 2 at Q' = 2 (a target with
+  # gamma^2 instead of gamma^3 would settle at 1.75 / 0.75 = 2.33). The stored `last` is the
+  # time limit (every 4th step of each env).
+  env = probe_envs.ConstantReward(episode_length=4)
+  config = ddpg.DDPGConfig(num_envs=8, steps_per_chunk=300, warmup_steps=0, replay_size=4096,
+                           batch_size=64, discounting=0.5, tau=0.05, critic_learning_rate=3e-3,
+                           normalize_observations=False, n_step=3, **TINY)
+  trainer = ddpg.make_trainer(config, env)
+  state, metrics, _ = _run_chunks(trainer, 2)
+  assert metrics[-1]["train/target"] == pytest.approx(2.0, abs=0.05)
+  assert metrics[-1]["train/q"] == pytest.approx(2.0, abs=0.05)
+  assert np.mean(jax.device_get(state.replay.data.last)[:int(state.replay.size)]) == 0.25
 
 
 # --------------------------------------------------------------------------------- trainer

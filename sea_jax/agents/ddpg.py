@@ -14,6 +14,8 @@ One training step, fused with the others of a chunk into a single `lax.scan` (Al
       sample a minibatch (s, a, r, d, s')
       a' = clip(mu'(s') + clip(eps, -c, c), -1, 1)       # eps = 0 for DDPG (TD3: smoothing)
       y = scale r + gamma d min_i Q'_i(s', a')           # one critic for DDPG, two for TD3
+                                                         # (n_step > 1: r the discounted sum of
+                                                         # n rewards, s' n steps on, gamma^n)
       critic step on sum_i mean (Q_i(s, a) - y)^2 / 2
       every policy_delay steps (1 for DDPG):
         actor step on -mean Q_1(s, mu(s)); soft target update w' <- tau w + (1 - tau) w'
@@ -105,6 +107,12 @@ class DDPGConfig(base.OffPolicyConfig):
   """Adam step size of the critics."""
   discounting: float = 0.99
   """Discount factor gamma per transition (per `action_repeat` env steps), in [0, 1)."""
+  n_step: int = 1
+  """Transitions summed in each critic target (n-step returns, as DDPGfD and D4PG):
+  `y = sum_{k<n} gamma^k r_t+k + gamma^n d Q'(s_t+n, mu'(s_t+n))`, shorter where the episode ends
+  or the later transitions are not stored yet (`replay.sample_n_step`); 1: the one-step target.
+  The buffer stores single steps either way; above 1 it also keeps which transitions ended an
+  episode."""
   tau: float = 0.005
   """Target-network soft-update rate (w' <- tau w + (1 - tau) w'), in (0, 1]; not a DMP time
   constant."""
@@ -159,6 +167,7 @@ class DDPGConfig(base.OffPolicyConfig):
       raise ValueError(f"guided: got {type(self.guided).__name__}, expected guided.GuidedConfig")
     validate.real("guided_alpha", self.guided_alpha, low=0)
     validate.integer("policy_delay", self.policy_delay, low=1)
+    validate.integer("n_step", self.n_step, low=1)
     validate.integer("warmup_steps", self.warmup_steps, low=0)
     validate.choice("exploration_noise", self.exploration_noise, NOISE_TYPES)
     validate.choice("activation", self.activation, tuple(networks.ACTIVATIONS))
@@ -243,6 +252,8 @@ class Transition(NamedTuple):
     next_obs: `[obs_size]` raw observation s_t+1, the episode's own (before any reset).
     teacher: `[action_size]` guided exploration only: the local controller's mean action at s_t,
       which the actor learns to reproduce; None otherwise.
+    last: `[]` n-step returns only (`DDPGConfig.n_step > 1`): 1 where the episode ended at
+      s_t+1 (terminated or truncated), 0 otherwise; None otherwise.
   """
 
   obs: jax.Array
@@ -251,6 +262,7 @@ class Transition(NamedTuple):
   discount: jax.Array
   next_obs: jax.Array
   teacher: Optional[jax.Array] = None
+  last: Optional[jax.Array] = None
 
 
 class PolicyParams(NamedTuple):
@@ -648,6 +660,7 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     num_decisions, num_conditions = check_guided(config, env, layout, local_envs)
   nets = make_networks(config, obs_size, action_size)
   buffer = replay.make_ring_buffer(capacity)
+  n_step = config.n_step > 1  # the buffer keeps `last`, targets sum n transitions
   actor_opt = optax.adam(config.actor_learning_rate)
   critic_opt = optax.adam(config.critic_learning_rate)
 
@@ -666,7 +679,8 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     zeros_action = jnp.zeros((action_size,), jnp.float32)
     example = Transition(obs=zeros_obs, action=zeros_action, reward=jnp.zeros(()),
                          discount=jnp.zeros(()), next_obs=zeros_obs,
-                         teacher=zeros_action if guided else None)
+                         teacher=zeros_action if guided else None,
+                         last=jnp.zeros(()) if n_step else None)
     conditions = None
     if guided:  # every env starts its condition's episode
       conditions = guided_lib.initial_conditions(
@@ -689,15 +703,19 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
   # ---------------------------------------------------------------- one gradient step
   def update(ts: TrainState, rng) -> tuple[TrainState, dict[str, jax.Array]]:
     k_sample, k_smooth = jax.random.split(base.device_rng(rng))
-    batch = buffer.sample(ts.replay, k_sample, local_batch)
+    if n_step:  # batch.discount is the bootstrap factor, gamma^K included
+      batch = replay.sample_n_step(ts.replay, k_sample, local_batch, config.n_step, local_envs,
+                                   config.discounting)
+      gamma = 1.0
+    else:
+      batch, gamma = buffer.sample(ts.replay, k_sample, local_batch), config.discounting
     obs = normalize(batch.obs, ts.normalizer)
     next_obs = normalize(batch.next_obs, ts.normalizer)
 
     next_action = target_actions(nets.actor.apply(ts.target_actor_params, next_obs), k_smooth,
                                  config.smoothing_noise, config.noise_clip)
     next_q = nets.critic.apply(ts.target_critic_params, next_obs, next_action)
-    target = td_targets(batch.reward, batch.discount, next_q, config.discounting,
-                        config.reward_scaling)
+    target = td_targets(batch.reward, batch.discount, next_q, gamma, config.reward_scaling)
     (c_loss, q), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
         ts.critic_params, nets, obs, batch.action, target)
     c_grads = jax.lax.pmean(c_grads, AXIS)
@@ -769,8 +787,11 @@ def make_trainer(config: DDPGConfig, env: Env, eval_env: Optional[Env] = None) -
     if config.normalize_observations:
       normalizer = running_statistics.update(normalizer, out.transition.obs,
                                              pmap_axis_name=AXIS)
+    transition = out.transition
+    if n_step:
+      transition = transition._replace(last=out.done.astype(jnp.float32))
     ts = ts.replace(
-        replay=buffer.insert(ts.replay, out.transition), normalizer=normalizer,
+        replay=buffer.insert(ts.replay, transition), normalizer=normalizer,
         env_state=out.env_state,
         episode_steps=jnp.where(out.done, 0, ts.episode_steps + config.action_repeat),
         episode_metrics=jax.tree.map(lambda v: jnp.where(out.done, 0.0, v), ep_metrics),

@@ -14,6 +14,11 @@ state donated, XLA updates the buffer in place: an insert costs `O(B)`, not `O(c
 
 Sampling is uniform with replacement over the filled slots only (`[0, size)`), never over the
 zeros of a buffer that has not filled yet.
+
+`sample_n_step` samples n-step transitions from a buffer that vectorized envs fill, one row per
+env per step (DDPG's and TD3's `n_step`, as in DDPGfD and D4PG): the same env's next transition
+is `stride` (the number of envs) rows later, so the returns are summed at sampling time and the
+buffer stores single steps; a run can change `n` without a new buffer.
 """
 
 from __future__ import annotations
@@ -119,3 +124,53 @@ def make_ring_buffer(capacity: int) -> RingBuffer:
     return jax.tree.map(lambda buf: buf[idx], state.data)
 
   return RingBuffer(init=init, insert=insert, sample=sample, capacity=capacity)
+
+
+@functools.partial(profiling.scoped, profiling.REPLAY)
+def sample_n_step(state: ReplayState, rng: jax.Array, batch_size: int, n: int, stride: int,
+                  gamma: float) -> PyTree:
+  """Uniform n-step transitions from a ring buffer of vectorized-env transitions.
+
+  The buffer's items are transitions with `reward`, `discount` (0 where the episode terminated
+  at the next observation), `last` (1 where the episode ended there, by termination or by a
+  time limit) and `next_obs`, inserted `stride` at a time (one per env, in the same env order
+  at every insert): the transition after row `i` of the same env is row `(i + stride) %
+  capacity`. From a uniformly drawn row `t` (as `RingBuffer.sample`), the n-step transition sums
+  the rewards of up to `n` transitions of its env,
+
+      R = sum_{k<K} gamma^k r_t+k,    bootstrap = gamma^K d_t+K-1,    s' = next_obs_t+K-1,
+
+  where `K <= n` stops after the first transition that ends its episode (`last`) and at the
+  newest rows, whose later transitions are not in the buffer yet. A critic's target is
+  `R + bootstrap Q'(s', mu'(s'))`. With `n = 1` it is the one-step transition with
+  `bootstrap = gamma d`.
+
+  Args:
+    state: the buffer (`RingBuffer.init`'s, filled by `insert`s of `stride` rows).
+    rng: the sampling key.
+    batch_size: transitions to draw.
+    n: the most transitions to sum, >= 1 (static).
+    stride: rows per insert (the envs of this buffer's device).
+    gamma: the discount factor per transition.
+
+  Returns:
+    The items at the drawn rows with `reward` replaced by `R`, `discount` by the bootstrap
+    factor (gamma included) and `next_obs` by `s'`.
+  """
+  data = state.data
+  capacity = jax.tree.leaves(data)[0].shape[0]
+  idx = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(state.size, 1))
+  later = (state.position - 1 - idx) % capacity  # rows inserted after row idx
+  alive = jnp.ones((batch_size,), jnp.float32)  # transition k of the sum is included
+  ret = jnp.zeros((batch_size,), jnp.float32)
+  final, bootstrap = idx, jnp.zeros((batch_size,), jnp.float32)
+  for k in range(n):
+    row = (idx + k * stride) % capacity
+    if k:
+      alive = alive * (k * stride <= later)
+    ret = ret + alive * gamma**k * data.reward[row]
+    final = jnp.where(alive > 0, row, final)
+    bootstrap = jnp.where(alive > 0, gamma**(k + 1) * data.discount[row], bootstrap)
+    alive = alive * (1.0 - data.last[row])
+  batch = jax.tree.map(lambda buf: buf[idx], data._replace(next_obs=None))
+  return batch._replace(reward=ret, discount=bootstrap, next_obs=data.next_obs[final])
