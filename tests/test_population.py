@@ -1,6 +1,7 @@
 """Populations (`sea_jax.agents.population`): many runs of one agent in one compiled program."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -115,6 +116,39 @@ def test_summaries_and_the_best_member():
       "a": 1.0}
 
 
+def test_a_screened_evaluation_screens_each_member_on_its_own(monkeypatch):
+  # The episodes are stood in for (no physics): episode i of the evaluation seed succeeds where
+  # i < p, p a member's parameter (carried into the stand-in as its env), with final error
+  # 1 + i. A member with p = 8 passes the screen of 4 episodes and reports all 8; one with p = 1
+  # (1 of 4) is screened out and reports its first 4. In one vmapped program (where the screen's
+  # `while_loop` runs as long as any member goes on) each member's metrics are its own
+  # evaluation's alone.
+  from sea_jax.envs import evaluation
+  keys = evaluation.evaluation_keys(8)
+
+  def episodes(p, policy, episode_keys):
+    index = jnp.argmax(jnp.all(episode_keys[:, None] == keys[None], axis=-1), axis=1)
+    f = index.astype(jnp.float32)
+    return evaluation.EvalResult(success=f < p, final_error=1 + f, final_speed=0 * f,
+                                 episode_return=f, peak_torque=f, blowups=0 * f,
+                                 action_saturation=0 * f)
+
+  monkeypatch.setattr(evaluation, "evaluate_keys", episodes)
+  evaluate = loop.task_spec_evaluation(
+      None, lambda params, deterministic=True: None, 8, evaluation.EVAL_SEED,
+      policy_env=lambda env, params: params, screen=4, target=0.9)
+  params = jnp.asarray([8.0, 1.0, 6.0])
+  out = {k: float(v) for k, v in jax.jit(population.vmap_evaluation(evaluate))(params).items()}
+  for i, p in enumerate(params):
+    alone = {k: float(v) for k, v in jax.jit(evaluate)(p).items()}
+    assert population.member_metrics(out, i) == pytest.approx(alone), i
+  assert [out[f"member/{i}/eval/episodes"] for i in range(3)] == [8.0, 4.0, 8.0]
+  assert [out[f"member/{i}/eval/screened_out"] for i in range(3)] == [0.0, 1.0, 0.0]
+  assert [out[f"member/{i}/eval/success_rate"] for i in range(3)] == [1.0, 0.25, 0.75]
+  assert [out[f"member/{i}/eval/final_error_median"] for i in range(3)] == [4.5, 2.5, 4.5]
+  assert out["population/best_member"] == 0.0 and out["population/solved_members"] == 1.0
+
+
 def test_the_member_grid_is_every_setting_with_every_seed():
   grid = population.member_grid((3, 4), {"learning_rate": (1e-3, 1e-2), "entropy_cost": (0.0,)})
   assert [(m.seed, m.hyperparams) for m in grid] == [
@@ -124,6 +158,7 @@ def test_the_member_grid_is_every_setting_with_every_seed():
       (4, {"learning_rate": 1e-2, "entropy_cost": 0.0})]
   assert grid[2].describe() == "seed 3, learning_rate=0.01, entropy_cost=0"
   assert [m.seed for m in population.member_grid((7, 8))] == [7, 8]  # no sweep: the seeds
+  assert [m.seed for m in population.member_grid(range(3))] == [0, 1, 2]  # README's range(8)
 
 
 @pytest.mark.parametrize("sweep, message", [

@@ -120,7 +120,7 @@ def check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:
   Raises:
     ValueError: one line naming the bad value.
   """
-  items = tuple(seeds) if isinstance(seeds, (list, tuple, np.ndarray)) else None
+  items = tuple(seeds) if isinstance(seeds, (list, tuple, range, np.ndarray)) else None
   if (not items or len(set(items)) != len(items)
       or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0
                  for s in items)):

@@ -235,7 +235,8 @@ class Setup:
     """TASK_SPEC's evaluation of the policy parameters during training
     (`loop.task_spec_evaluation`, every member at once for a population), on `episodes`
     episodes from `seed`, screened by the first `screen` of them (not in a population: under
-    `vmap` every member's blocks would run while any member's screen passes)."""
+    `vmap` every member's blocks run while any member's screen passes: 2.1x an unscreened
+    evaluation for 8 PPO members, README "Screened evaluations")."""
     screen = screen if self.members is None else 0
     target = base.screen_target(self.trainer.config)
 
