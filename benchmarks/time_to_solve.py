@@ -709,8 +709,8 @@ def main(argv: Optional[list[str]] = None) -> int:
   print(f"run records and logs in {work}", flush=True)
 
   machine = {"platform": platform.platform(), "processor": platform.processor(),
-             "cpu_count": os.cpu_count(), "python": platform.python_version(),
-             "load_at_start": _load()}
+             "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
+             "python": platform.python_version(), "load_at_start": _load()}
   runs = []
   # The classical controller has no training seed: one run per task.
   jobs = [("classical", t, None) for t in tasks if not args.no_classical]
@@ -743,6 +743,7 @@ def main(argv: Optional[list[str]] = None) -> int:
   runs = run_pinned(jobs, args.parallel, one)
   machine["load_at_end"] = _load()
   machine["parallel"] = args.parallel
+  measured_on = machine  # this call's machine and loads (the table's line), merged or not
 
   if earlier is not None:  # a merged (agent, task) replaces all of its earlier seeds
     new = {(r["agent"], r["task"]) for r in runs}
@@ -762,7 +763,7 @@ def main(argv: Optional[list[str]] = None) -> int:
   tmp = out.with_suffix(".tmp")
   tmp.write_text(json.dumps(result, indent=1, default=float))
   os.replace(tmp, out)  # a failed write leaves earlier results untouched
-  print_table(rows, args.cap, machine)
+  print_table(rows, args.cap, measured_on)
   profiled = [(f"{r['agent']} {r['task']} {r.get('seed')}", r["breakdown"]) for r in runs
               if r.get("breakdown")]
   if profiled:
@@ -771,6 +772,20 @@ def main(argv: Optional[list[str]] = None) -> int:
     print(profiling.format_breakdown(profiled))
   print(f"wrote {out}")
   return 0
+
+
+def cpu_model() -> Optional[str]:
+  """The CPU's model name (Linux's /proc/cpuinfo), e.g. 'Intel(R) Xeon(R) Processor @ 2.60GHz';
+  None where it cannot be read. `platform.processor()` is empty on most Linux machines, and
+  this project's 2-core machines differ by 1.6x in compile time between models."""
+  try:
+    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+      key, _, value = line.partition(":")
+      if key.strip() == "model name":
+        return value.strip()
+  except OSError:
+    pass
+  return None
 
 
 def print_table(rows: list[dict[str, Any]], cap: float, machine: dict[str, Any]) -> None:

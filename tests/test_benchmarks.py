@@ -102,10 +102,17 @@ def test_merge_replaces_only_the_rerun_rows(tts, tmp_path, monkeypatch):
   out = tmp_path / "tts.json"
   monkeypatch.setattr(tts, "run_one", fake_run(0.5))
   assert tts.main(["--agents", "ppo,sac", "--no-classical", "--out", str(out)]) == 0
+  import json
+  # A table whose machine record was assembled by hand (no loads of its own) still merges and
+  # prints: the table's line names the merging call's machine.
+  table = json.loads(out.read_text())
+  table["machine"] = {"note": "assembled by hand", "cpu_count": 2}
+  out.write_text(json.dumps(table))
   monkeypatch.setattr(tts, "run_one", fake_run(1.0))
   assert tts.main(["--agents", "sac", "--tasks", "seed", "--no-classical", "--merge",
                    "--out", str(out)]) == 0
-  import json
+  merged = json.loads(out.read_text())["machine"]
+  assert merged["note"] == "assembled by hand" and "load_at_start" in merged["merged"][0]
   rows = {(r["agent"], r["task"]): r["solved"] for r in json.loads(out.read_text())["rows"]}
   assert rows == {("ppo", "seed"): False, ("ppo", "reach"): False, ("sac", "seed"): True,
                   ("sac", "reach"): False}

@@ -91,13 +91,12 @@ class SACConfig(base.OffPolicyConfig):
   """Settings of a SAC run, validated on construction (the run and replay settings:
   `base.OffPolicyConfig`).
 
-  The defaults learn TASK_SPEC's `reach` in position mode on 2 CPU cores (solved in 44-50 s,
-  4.0-4.8 M env steps, over training seeds 0-2, with `benchmarks/time_to_solve.py`) and `seed` in
-  torque mode (100-167 s).
+  The defaults learn TASK_SPEC's `reach` in position mode and `seed` in torque mode on 2 CPU
+  cores (`benchmarks/time_to_solve.py` over training seeds 0-2: README, "Time to solve").
   They are DDPG's `SEA_SETTINGS` where the two share a meaning: each action is held for 5
   control steps (`action_repeat=5`, 20 Hz decisions), 128 envs, 2 gradient steps per vectorized
-  step (one per 320 env steps), a discount of 0.95 per transition (about a second), step size
-  1e-3, 128-unit networks, and the SAC paper's target entropy `-action_size` (Brax's
+  step (one per 320 env steps), a discount of 0.95 per transition (about a second), 128-unit
+  networks; a step size of 3e-3 (`learning_rate`), and the SAC paper's target entropy `-action_size` (Brax's
   `-0.5 * action_size` keeps the policy too wide for the success test's 0.05 rad). The previous defaults (64 envs, `action_repeat=10`, 8 gradient steps
   per vectorized step, Brax's target entropy) reached about 60% on `reach` in 5 minutes. In
   torque mode the target entropy is 0 by default (`default_target_entropy`).
@@ -118,8 +117,10 @@ class SACConfig(base.OffPolicyConfig):
   replay_size: int = 500_000
   min_replay_size: int = 8_192
   """Transitions collected (by the initial policy) before the first gradient step."""
-  learning_rate: float = 1e-3
-  """Adam step size of the actor and the critics (Brax's `learning_rate`)."""
+  learning_rate: float = 3e-3
+  """Adam step size of the actor and the critics (Brax's `learning_rate`). 3e-3 since session 22
+  (was 1e-3, DDPG's): `reach` solved after 3.2 M env steps instead of 4.5 M (medians over seeds
+  0-2), `seed` after 10.6 M instead of 13.1 M (README, "Time to solve")."""
   alpha_learning_rate: float = 3e-4
   """Adam step size of the temperature's log (fixed at 3e-4 in Brax's `sac.train`)."""
   discounting: float = 0.95
