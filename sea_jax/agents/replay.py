@@ -119,11 +119,17 @@ def make_ring_buffer(capacity: int) -> RingBuffer:
 
   @functools.partial(profiling.scoped, profiling.REPLAY)
   def sample(state: ReplayState, rng: jax.Array, batch_size: int) -> PyTree:
-    # Uniform over [0, size); an empty buffer yields slot 0 (zeros): callers wait for data.
-    idx = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(state.size, 1))
+    idx = draw_rows(state, rng, batch_size)
     return jax.tree.map(lambda buf: buf[idx], state.data)
 
   return RingBuffer(init=init, insert=insert, sample=sample, capacity=capacity)
+
+
+def draw_rows(state: ReplayState, rng: jax.Array, batch_size: int) -> jax.Array:
+  """`[batch_size]` int32 rows drawn uniformly with replacement over the filled slots `[0,
+  size)` (`RingBuffer.sample`'s and `sample_n_step`'s draw); an empty buffer yields row 0
+  (zeros): callers wait for data."""
+  return jax.random.randint(rng, (batch_size,), 0, jnp.maximum(state.size, 1))
 
 
 @functools.partial(profiling.scoped, profiling.REPLAY)
@@ -159,7 +165,7 @@ def sample_n_step(state: ReplayState, rng: jax.Array, batch_size: int, n: int, s
   """
   data = state.data
   capacity = jax.tree.leaves(data)[0].shape[0]
-  idx = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(state.size, 1))
+  idx = draw_rows(state, rng, batch_size)
   later = (state.position - 1 - idx) % capacity  # rows inserted after row idx
   alive = jnp.ones((batch_size,), jnp.float32)  # transition k of the sum is included
   ret = jnp.zeros((batch_size,), jnp.float32)
