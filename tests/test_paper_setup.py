@@ -57,11 +57,14 @@ def test_each_cause_switches_only_its_own_fields(algo):
     assert _changed(env1, env0) == env_fields, cause
     assert _changed(agent1, agent0) == agent_fields, cause
   # All causes switched: the real arm with the bounded reward, and for DDPG the project's own
-  # settings (ddpg.SEA_SETTINGS) except the paper's OU noise, which every row keeps.
+  # settings (ddpg.SEA_SETTINGS) except the paper's OU noise, which every row keeps, and the step
+  # sizes the study was measured with.
   env_all, agent_all = paper.setup(algo, paper.CAUSES)
   assert env_all == env_lib.EnvConfig(task="seed", action_mode="torque")
   if algo == "ddpg":
-    assert agent_all == ddpg.DDPGConfig(**{**ddpg.SEA_SETTINGS, "exploration_noise": "ou"})
+    assert agent_all == ddpg.DDPGConfig(**{**ddpg.SEA_SETTINGS, "exploration_noise": "ou",
+                                           "actor_learning_rate": 1e-3,
+                                           "critic_learning_rate": 1e-3})
   else:
     assert (agent_all.num_envs, agent_all.action_repeat, agent_all.objective) == (
         512, 5, "kl_penalty")

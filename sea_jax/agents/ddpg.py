@@ -200,24 +200,27 @@ class DDPGConfig(base.OffPolicyConfig):
 SEA_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
     num_timesteps=40_000_000, num_envs=128, action_repeat=5, steps_per_chunk=250,
     warmup_steps=20_000, grad_updates_per_step=2, batch_size=256, discounting=0.95, tau=0.01,
-    noise_std=0.2, actor_learning_rate=1e-3, critic_learning_rate=1e-3,
+    noise_std=0.2, actor_learning_rate=3e-3, critic_learning_rate=3e-3,
     actor_hidden_sizes=(128, 128), critic_hidden_sizes=(128, 128)))
 """Overrides that learned TASK_SPEC's tasks on 2 shared CPU cores, `DDPGConfig(**SEA_SETTINGS)`
 (with the env's `backend='fused'`): with `benchmarks/time_to_solve.py` DDPG solved `seed` in
-torque mode after 13.3 M env steps (89.8 s) and `reach` in position mode after 5.3 M (46.6 s); TD3
-`seed` after 17.0 M (130.4 s) and `reach` after 6.4 M (50.2 s) (medians over training seeds
-0-2). `num_timesteps` is a budget that leaves room (the CLI stops at the first solving
-evaluation). With the generic defaults (`action_repeat=1`) DDPG does not learn the arm."""
+torque mode after 9.4 M env steps and `reach` in position mode after 2.7 M; TD3 `seed` after
+12.5 M and `reach` after 4.2 M (medians over training seeds 0-2, session 23; with the step sizes
+1e-3 of before, 13.3 / 5.1 / 17.1 / 6.6 M: README, "Time to solve"). `num_timesteps` is a budget
+that leaves room (the CLI stops at the first solving evaluation). With the generic defaults
+(`action_repeat=1`) DDPG does not learn the arm."""
 
 
 GUIDED_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
     SEA_SETTINGS, exploration="guided", num_envs=256, steps_per_chunk=100,
-    grad_updates_per_step=8, replay_size=102_400))
+    grad_updates_per_step=8, replay_size=102_400, actor_learning_rate=1e-3,
+    critic_learning_rate=1e-3))
 """`SEA_SETTINGS` with guided exploration (`DDPGConfig(**GUIDED_SETTINGS)`): 32 conditions of 8
 rollouts (4 of them driven by the actor) on 256 envs, one iteration (one episode) per chunk on
 the 500-step tasks at `action_repeat=5`, 8 gradient steps per vectorized step (the regression
 onto the controllers needs more than the critic alone), a light critic term (`guided_alpha`), a
-replay buffer of 4 iterations (a condition's lifetime: older labels are of retired controllers).
+replay buffer of 4 iterations (a condition's lifetime: older labels are of retired controllers),
+and the step sizes 1e-3 it was measured with (`SEA_SETTINGS`' until session 23).
 See README, "Guided exploration", for what it reached on `reach-payload`."""
 
 

@@ -59,14 +59,16 @@ observation normalization, action repeat 1; OU noise and one gradient step per e
 DDPG; the KL-penalty objective for PPO)."""
 
 _PROJECT: Mapping[str, Mapping[str, Any]] = types.MappingProxyType({
-    "ddpg": types.MappingProxyType(dict(exploration_noise="ou")),
+    "ddpg": types.MappingProxyType(dict(
+        exploration_noise="ou", actor_learning_rate=1e-3, critic_learning_rate=1e-3)),
     "ppo": types.MappingProxyType(dict(
         objective="kl_penalty", action_repeat=5, discounting=0.95, unroll_length=16)),
 })
-"""The project's settings the presets start from (besides `ddpg.SEA_SETTINGS` / `PPOConfig()`):
-PPO's torque-mode settings (`ppo.TORQUE_SETTINGS` with 16 SGD passes, as the reproduction
-study measured them; the time-to-solve table runs 8 since session 17); the paper's noise and
-objective, which every row keeps."""
+"""The project's settings the presets start from (besides `ddpg.SEA_SETTINGS` / `PPOConfig()`),
+as the reproduction study measured them: PPO's torque-mode settings (`ppo.TORQUE_SETTINGS` with
+16 SGD passes; the time-to-solve table runs 8 since session 17), DDPG's step sizes 1e-3
+(`SEA_SETTINGS` has 3e-3 since session 23); the paper's noise and objective, which every row
+keeps."""
 
 CAUSES = ("real_rotors", "shaped_reward", "parallel_envs", "action_repeat", "obs_normalization")
 """The paper's choices that this project makes differently, each switchable on its own."""
