@@ -743,7 +743,7 @@ def main(argv: Optional[list[str]] = None) -> int:
   runs = run_pinned(jobs, args.parallel, one)
   machine["load_at_end"] = _load()
   machine["parallel"] = args.parallel
-  measured_on = machine  # this call's machine and loads (the table's line), merged or not
+  record = machine  # the JSON's machine record; the table's line names this call's machine
 
   if earlier is not None:  # a merged (agent, task) replaces all of its earlier seeds
     new = {(r["agent"], r["task"]) for r in runs}
@@ -751,19 +751,19 @@ def main(argv: Optional[list[str]] = None) -> int:
     order = {a: i for i, a in enumerate(("classical",) + AGENTS + OPTIONAL_AGENTS)}
     runs.sort(key=lambda r: (order.get(r["agent"], len(order)), TASKS.index(r["task"]),
                              r.get("seed") or 0))
-    machine = {**earlier["machine"], "merged": earlier["machine"].get("merged", []) + [
+    record = {**earlier["machine"], "merged": earlier["machine"].get("merged", []) + [
         {**machine, "runs": sorted(f"{a} {t}" for a, t in new)}]}
   seed_rows = [{**summarize(r), "seed": r.get("seed")} for r in runs]
   rows = aggregate(seed_rows)
   result = {"task_spec": "TASK_SPEC v2: solved = >= 90% of 256 deterministic episodes",
             "cap_s": args.cap, "eval_interval_s": args.eval_interval, "backend": args.backend,
             "eval_screen": args.eval_screen, "eval_share": args.eval_share,
-            "machine": machine,
+            "machine": record,
             "rows": rows, "seed_rows": seed_rows, "runs": runs}
   tmp = out.with_suffix(".tmp")
   tmp.write_text(json.dumps(result, indent=1, default=float))
   os.replace(tmp, out)  # a failed write leaves earlier results untouched
-  print_table(rows, args.cap, measured_on)
+  print_table(rows, args.cap, machine)
   profiled = [(f"{r['agent']} {r['task']} {r.get('seed')}", r["breakdown"]) for r in runs
               if r.get("breakdown")]
   if profiled:

@@ -96,8 +96,9 @@ class SACConfig(base.OffPolicyConfig):
   They are DDPG's `SEA_SETTINGS` where the two share a meaning: each action is held for 5
   control steps (`action_repeat=5`, 20 Hz decisions), 128 envs, 2 gradient steps per vectorized
   step (one per 320 env steps), a discount of 0.95 per transition (about a second), 128-unit
-  networks, a step size of 3e-3 (`learning_rate`; DDPG's two); and the SAC paper's target entropy `-action_size` (Brax's
-  `-0.5 * action_size` keeps the policy too wide for the success test's 0.05 rad). The previous defaults (64 envs, `action_repeat=10`, 8 gradient steps
+  networks, the step size 3e-3 (`learning_rate`, as DDPG's two), and the SAC paper's target
+  entropy `-action_size` (Brax's `-0.5 * action_size` keeps the policy too wide for the success
+  test's 0.05 rad). The previous defaults (64 envs, `action_repeat=10`, 8 gradient steps
   per vectorized step, Brax's target entropy) reached about 60% on `reach` in 5 minutes. In
   torque mode the target entropy is 0 by default (`default_target_entropy`).
 
