@@ -12,11 +12,16 @@ only: whether a variant needs more env steps to solve is the time-to-solve bench
     python benchmarks/chunk_ab.py --agent sac --task reach --variant 'num_envs=256;batch_size=512'
     python benchmarks/chunk_ab.py --agent ddpg --task reach --variant grad_updates_per_step=4 \\
         --rounds 8 --out /tmp/ab.json
+    python benchmarks/chunk_ab.py --agent ppo --task reach --variant members=8 \\
+        --variant 'members=8;batching=sequential'      # populations against one run
 
 Each `--variant` is one or more FIELD=VALUE items separated by `;` (VALUE a Python literal, as
 `time_to_solve.py --set`); the table gives each variant's compile, its chunk's median and
 fastest wall time over the rounds, env steps per second and the ratio of its median chunk to
 `base`'s (the env steps of a chunk may differ between variants: compare the steps/s then).
+Two items are not config fields: `members=N` makes the variant a population of N seeds
+(`sea_jax.agents.population`; its env steps count every member's) and `batching=vmap|sequential`
+how its program runs them (default vmap).
 """
 
 from __future__ import annotations
@@ -39,12 +44,43 @@ import time_to_solve  # noqa: E402  (the benchmark's agent settings)
 RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
 
+POPULATION_ITEMS = ("members", "batching")
+"""Items of a variant that make it a population rather than change the config."""
+
+
 def parse_variant(text: str) -> dict[str, Any]:
-  """`'a=1;b=(64, 64)'` as `{'a': 1, 'b': (64, 64)}` (`time_to_solve.parse_overrides` items)."""
+  """`'a=1;b=(64, 64)'` as `{'a': 1, 'b': (64, 64)}` (`time_to_solve.parse_overrides` items;
+  `members` and `batching` as `split_population` checks them)."""
   items = [item.strip() for item in text.split(";") if item.strip()]
   if not items:
     raise ValueError(f"--variant: got {text!r}, expected FIELD=VALUE[;FIELD=VALUE...]")
-  return time_to_solve.parse_overrides(items)
+  overrides = time_to_solve.parse_overrides(items)
+  split_population(overrides)
+  return overrides
+
+
+def split_population(overrides: dict[str, Any]) -> tuple[dict[str, Any], Optional[dict]]:
+  """`(config overrides, population)`: the population `{"members": N, "batching": B}` of a
+  variant that has `members` (None without).
+
+  Raises:
+    ValueError: one line naming a bad `members` or `batching`, or `batching` without `members`.
+  """
+  from sea_jax.agents import population
+  rest = {k: v for k, v in overrides.items() if k not in POPULATION_ITEMS}
+  if "members" not in overrides:
+    if "batching" in overrides:
+      raise ValueError("--variant: batching is a population's: add members=N")
+    return rest, None
+  members = overrides["members"]
+  if not isinstance(members, int) or isinstance(members, bool) or members < 1:
+    raise ValueError(f"--variant: members: got {members!r}, expected an integer >= 1")
+  batching = overrides.get("batching", "vmap")
+  try:
+    population.check_batching(batching)
+  except ValueError as e:
+    raise ValueError(f"--variant: {e}") from None
+  return rest, {"members": members, "batching": batching}
 
 
 def measure(agent: str, task: str, variants: list[dict[str, Any]], rounds: int,
@@ -52,6 +88,7 @@ def measure(agent: str, task: str, variants: list[dict[str, Any]], rounds: int,
   """One row per variant (`variants[0]` is the base, usually `{}`): compile seconds, chunk wall
   times over `rounds` alternated rounds, env steps per chunk."""
   import jax
+  from sea_jax.agents import population
   from sea_jax.envs import make
 
   module = time_to_solve.agent_module(agent)
@@ -64,8 +101,13 @@ def measure(agent: str, task: str, variants: list[dict[str, Any]], rounds: int,
   env = make.make_env(env_config)
   runs = []
   for overrides in variants:  # every program compiled before any is timed
-    config = time_to_solve.with_overrides(base, overrides)
+    fields, members = split_population(overrides)
+    config = time_to_solve.with_overrides(base, fields)
     trainer = module.make_trainer(config, env)
+    count = 1
+    if members:
+      count = members["members"]
+      trainer = population.make_population(trainer, range(count), batching=members["batching"])
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
     chunk = jax.jit(trainer.chunk, donate_argnums=(0,)).lower(state).compile()
@@ -73,8 +115,9 @@ def measure(agent: str, task: str, variants: list[dict[str, Any]], rounds: int,
     steps_before = int(trainer.env_steps(state))
     state, _ = chunk(state)  # the first run of a program is not timed
     jax.block_until_ready(state)
-    runs.append(dict(chunk=chunk, state=state, compile_s=compile_s, times=[],
-                     env_steps_per_chunk=int(trainer.env_steps(state)) - steps_before))
+    # A population's counter is its first member's: every member steps alike.
+    runs.append(dict(chunk=chunk, state=state, compile_s=compile_s, times=[], members=count,
+                     env_steps_per_chunk=count * (int(trainer.env_steps(state)) - steps_before)))
   for _ in range(rounds):
     for run in runs:
       t0 = time.perf_counter()
@@ -87,7 +130,8 @@ def measure(agent: str, task: str, variants: list[dict[str, Any]], rounds: int,
     median = statistics.median(run["times"])
     rows.append(dict(variant=format_variant(overrides), overrides=overrides,
                      compile_s=run["compile_s"], chunk_s=run["times"], chunk_median_s=median,
-                     chunk_min_s=min(run["times"]), env_steps_per_chunk=run["env_steps_per_chunk"],
+                     chunk_min_s=min(run["times"]), members=run["members"],
+                     env_steps_per_chunk=run["env_steps_per_chunk"],
                      env_steps_per_s=run["env_steps_per_chunk"] / median,
                      ratio_to_base=median / base_median))
   return rows
@@ -126,7 +170,7 @@ def main(argv: Optional[list[str]] = None) -> int:
   try:
     variants = [{}] + [parse_variant(v) for v in args.variant]
     for overrides in variants[1:]:  # a bad field or value is named before anything compiles
-      time_to_solve.agent_config(args.agent, args.task, overrides)
+      time_to_solve.agent_config(args.agent, args.task, split_population(overrides)[0])
   except ValueError as e:
     parser.error(str(e).replace("--set:", "--variant:"))
 

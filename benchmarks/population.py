@@ -2,10 +2,12 @@
 
     python benchmarks/population.py                      # PPO on reach: 8 seeds vs seed 0 alone
     python benchmarks/population.py --members 4 --cap 300 --agent sac
+    python benchmarks/population.py --batching sequential   # the members one after another
 
 Each measurement is its own process (cold start, XLA's persistent compilation cache off, the
 clock from the process start, as `time_to_solve.py`): first the agent alone from `seeds[0]`,
-then the population of `--members` seeds (`sea_jax.agents.population`, one `vmap`ped program),
+then the population of `--members` seeds (`sea_jax.agents.population`, one program, its members
+`vmap`ped or, with `--batching sequential`, one after another),
 both with `time_to_solve.py`'s settings for the agent and task and TASK_SPEC's evaluation
 (256 episodes from the evaluation seed) every `--eval-interval` seconds of training; the
 population evaluates all its members at once. A run ends when every member has solved (>= 90%
@@ -58,12 +60,13 @@ def worker(args: argparse.Namespace) -> dict[str, Any]:
   env = make.make_env(tts.env_config(args.agent, args.task, "fused"))
   trainer = tts.agent_module(args.agent).make_trainer(config, env)
   alone = len(seeds) == 1 and not args.as_population
-  run = trainer if alone else population.make_population(trainer, seeds)
+  run = trainer if alone else population.make_population(trainer, seeds, batching=args.batching)
   base_eval = loop.task_spec_evaluation(loop.full_length_env(env), trainer.make_policy,
                                         evaluation.EVAL_EPISODES, evaluation.EVAL_SEED,
                                         trainer.policy_env)
-  evaluate_fn = base_eval if alone else population.vmap_evaluation(base_eval)
+  evaluate_fn = base_eval if alone else population.members_evaluation(base_eval, args.batching)
   record: dict[str, Any] = {"seeds": seeds, "members": len(seeds), "alone": alone,
+                            "batching": None if alone else args.batching,
                             "agent": args.agent, "task": args.task, "curve": [],
                             "imported_s": time.time() - _T_START}
   solved_at: dict[int, float] = {}
@@ -117,7 +120,8 @@ def run_worker(args: argparse.Namespace, seeds: list[int], as_population: bool) 
   out = pathlib.Path(tempfile.mkdtemp(prefix="population_")) / "record.json"
   cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--agent", args.agent,
          "--task", args.task, "--seeds", ",".join(map(str, seeds)), "--cap", str(args.cap),
-         "--eval-interval", str(args.eval_interval), "--record", str(out)]
+         "--eval-interval", str(args.eval_interval), "--record", str(out),
+         "--batching", args.batching]
   cmd += ["--as-population"] if as_population else []
   env = dict(os.environ)
   env.pop("JAX_COMPILATION_CACHE_DIR", None)
@@ -134,7 +138,8 @@ def run_worker(args: argparse.Namespace, seeds: list[int], as_population: bool) 
 def print_table(result: dict[str, Any]) -> None:
   alone, pop = result["alone"], result["population"]
   ratio = result["ratio_all_solved_to_alone"]
-  print(f"\nPopulation vs one run ({result['agent']} on {result['task']}; "
+  print(f"\nPopulation ({pop.get('batching', 'vmap')}) vs one run ({result['agent']} on "
+        f"{result['task']}; "
         f"{result['machine']['cpu_count']} CPU cores; cap {result['cap_s']:.0f} s)")
   print(f"{'':<28} {'members':>7} {'compile s':>9} {'env steps/s':>12} {'solved':>7} "
         f"{'time to solve s (each member)':<40}")
@@ -155,6 +160,8 @@ def main(argv=None) -> int:
   parser.add_argument("--members", type=int, default=8)
   parser.add_argument("--cap", type=float, default=300.0, help="cap per measurement, s")
   parser.add_argument("--eval-interval", type=float, default=5.0)
+  parser.add_argument("--batching", default="vmap", choices=("vmap", "sequential"),
+                      help="how the population's program runs its members")
   parser.add_argument("--out", default=str(RESULTS / "population.json"))
   parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   parser.add_argument("--seeds", default=None, help=argparse.SUPPRESS)
@@ -176,7 +183,7 @@ def main(argv=None) -> int:
   print(f"[{time.strftime('%H:%M:%S')}] a population of {args.members}", flush=True)
   pop = run_worker(args, seeds, as_population=True)
   t_alone, t_all = alone["solved_at_s"][0], pop["all_solved_s"]
-  result = {"agent": args.agent, "task": args.task, "cap_s": args.cap,
+  result = {"agent": args.agent, "task": args.task, "cap_s": args.cap, "batching": args.batching,
             "eval_interval_s": args.eval_interval,
             "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
                         "load_at_start": load,

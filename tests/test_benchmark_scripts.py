@@ -59,6 +59,7 @@ def results_untouched():
     ("dmp.py", ("--quick", "--batches", "--out")),
     ("chunk_ab.py", ("--agent", "--task", "--variant", "--rounds", "--quick", "--out")),
     ("warm_start.py", ("--runs", "--repeats", "--out")),
+    ("population.py", ("--agent", "--members", "--cap", "--batching", "--out")),
 ])
 def test_help_lists_the_options(script, flags):
   out = _help(BENCH / script)
@@ -209,7 +210,26 @@ def test_chunk_ab_alternates_the_variants_programs_in_one_process():
   assert table[3].startswith("num_updates_per_batch=2; learning_rate=0.001")
 
 
+def test_chunk_ab_measures_populations_beside_one_run():
+  chunk_ab = _load_script("chunk_ab.py")
+  variants = [{}, chunk_ab.parse_variant("members=2"),
+              chunk_ab.parse_variant("members=2; batching=sequential; learning_rate=1e-3")]
+  assert variants[2] == {"members": 2, "batching": "sequential", "learning_rate": 1e-3}
+  assert chunk_ab.split_population(variants[2]) == (
+      {"learning_rate": 1e-3}, {"members": 2, "batching": "sequential"})
+  rows = chunk_ab.measure("ppo", "seed", variants, rounds=2, quick=True)
+  # Every member's env steps: 2 x 320 a chunk.
+  assert [(r["members"], r["env_steps_per_chunk"]) for r in rows] == [(1, 320), (2, 640),
+                                                                       (2, 640)]
+  for row in rows:
+    assert row["env_steps_per_s"] == pytest.approx(row["env_steps_per_chunk"]
+                                                   / row["chunk_median_s"])
+
+
 @pytest.mark.parametrize("argv, expected", [
+    (["--variant", "members=0"], "--variant: members: got 0, expected an integer >= 1"),
+    (["--variant", "members=2;batching=scan"], "--variant: batching: got 'scan', expected one of"),
+    (["--variant", "batching=vmap"], "batching is a population's: add members=N"),
     (["--variant", "nonsense=3"], "--variant: PPOConfig has no field 'nonsense'"),
     (["--task", "seed", "--variant", "num_envs=0"], "num_envs: got 0"),
     (["--variant", ";"], "expected FIELD=VALUE"),

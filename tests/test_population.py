@@ -83,6 +83,45 @@ def test_a_member_is_the_run_alone_up_to_float32_rounding(runs):
   assert members[best]["eval/success_rate"] == max(m["eval/success_rate"] for m in members)
 
 
+@pytest.fixture(scope="module")
+def sequential():
+  """The population of `runs` with its members one after another in the program."""
+  pop = population.make_population(ppo.make_trainer(ppo.PPOConfig(**TINY_PPO, seed=5),
+                                                     cheap_env()), (2, 5), SWEEP,
+                                   batching="sequential")
+  together, metrics = loop.run_chunks(pop)
+  return pop, together, metrics
+
+
+def test_a_sequential_member_is_bitwise_the_run_alone(runs, sequential):
+  trainer, _, alone, alone_metrics, vmapped, _ = runs
+  pop, together, pop_metrics = sequential
+  assert pop.env_steps(together) == trainer.env_steps(alone) == 128
+  # Every leaf of member 1 (seed 5, entropy cost 0.05) is the run alone's, bit for bit, floats
+  # included; and so is every metric of its training and evaluation.
+  mine = population.member(together, 1)
+  leaves = list(zip(jax.tree.leaves(alone), jax.tree.leaves(mine)))
+  assert len(leaves) == len(jax.tree.leaves(alone)) > 50
+  for x, y in leaves:
+    x, y = np.asarray(x), np.asarray(y)
+    assert x.shape == y.shape and x.dtype == y.dtype
+    np.testing.assert_array_equal(y, x)
+  metrics = population.member_metrics(pop_metrics, 1)
+  shared = [k for k in alone_metrics if k.startswith(("train/", "eval/")) and k in metrics]
+  assert {"train/policy_loss", "eval/episode_reward", "eval/final_error_median"} <= set(shared)
+  assert {k: metrics[k] for k in shared} == {k: alone_metrics[k] for k in shared}
+  # The other members are the vmapped population's, to float32 rounding (the same runs), and
+  # differ from member 1 (seed 2; seed 5 with the config's entropy cost).
+  for i in range(4):
+    a, b = population.member(together, i), population.member(vmapped, i)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+      np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-5)
+  assert _max_difference(population.member(together, 0), alone) > 1e-2
+  assert _max_difference(population.member(together, 3), alone) > 1e-3
+  with pytest.raises(ValueError, match=r"^batching: got 'map', expected one of vmap, sequen"):
+    population.make_population(trainer, (0, 1), batching="map")
+
+
 def test_member_policies_act_as_the_run_alone(runs):
   trainer, pop, alone, _, together, _ = runs
   params = pop.policy_params(together)
@@ -116,13 +155,14 @@ def test_summaries_and_the_best_member():
       "a": 1.0}
 
 
-def test_a_screened_evaluation_screens_each_member_on_its_own(monkeypatch):
+@pytest.mark.parametrize("batching", population.BATCHINGS)
+def test_a_screened_evaluation_screens_each_member_on_its_own(monkeypatch, batching):
   # The episodes are stood in for (no physics): episode i of the evaluation seed succeeds where
   # i < p, p a member's parameter (carried into the stand-in as its env), with final error
   # 1 + i. A member with p = 8 passes the screen of 4 episodes and reports all 8; one with p = 1
-  # (1 of 4) is screened out and reports its first 4. In one vmapped program (where the screen's
-  # `while_loop` runs as long as any member goes on) each member's metrics are its own
-  # evaluation's alone.
+  # (1 of 4) is screened out and reports its first 4. In one program, vmapped (where the
+  # screen's `while_loop` runs as long as any member goes on) or sequential, each member's
+  # metrics are its own evaluation's alone.
   from sea_jax.envs import evaluation
   keys = evaluation.evaluation_keys(8)
 
@@ -138,7 +178,8 @@ def test_a_screened_evaluation_screens_each_member_on_its_own(monkeypatch):
       None, lambda params, deterministic=True: None, 8, evaluation.EVAL_SEED,
       policy_env=lambda env, params: params, screen=4, target=0.9)
   params = jnp.asarray([8.0, 1.0, 6.0])
-  out = {k: float(v) for k, v in jax.jit(population.vmap_evaluation(evaluate))(params).items()}
+  members = population.members_evaluation(evaluate, batching)
+  out = {k: float(v) for k, v in jax.jit(members)(params).items()}
   for i, p in enumerate(params):
     alone = {k: float(v) for k, v in jax.jit(evaluate)(p).items()}
     assert population.member_metrics(out, i) == pytest.approx(alone), i
@@ -282,3 +323,36 @@ def test_the_cli_trains_resumes_and_evaluates_a_population(tmp_path, capsys):
     assert code == 2 and len(err.strip().splitlines()) == 1 and "--sweep" in err, err
   assert not (tmp_path / "bad").exists()
   del runs
+
+
+def test_the_cli_runs_a_sequential_population_bitwise_as_the_runs_alone(tmp_path, capsys):
+  import json
+  # Seeds 4 and 5 with no sweep: 2 members one after another in one program; member 1 is the
+  # run alone from --ppo.seed 5, metric for metric.
+  cli_pop = [*CLI_PPO[:-2], "--population", "sequential"]
+  code, out, err = _cli([*cli_pop, "--runs-dir", tmp_path, "--name", "seq"], capsys)
+  assert code == 0, err
+  assert json.loads((tmp_path / "seq" / "config.json").read_text())["run"]["population"] == (
+      "sequential")
+  alone = [*CLI_PPO[:-6], "--ppo.seed", "5"]  # no --seeds, no --sweep
+  code, _, err = _cli([*alone, "--runs-dir", tmp_path, "--name", "alone"], capsys)
+  assert code == 0, err
+  together, by_itself = _rows(tmp_path / "seq"), _rows(tmp_path / "alone")
+  assert len(together) == len(by_itself) == 4
+  compared = set()
+  for row, single in zip(together, by_itself):
+    mine = {k[len("member/1/"):]: v for k, v in row.items() if k.startswith("member/1/")}
+    shared = [k for k in single if k in mine]
+    assert {k: mine[k] for k in shared} == {k: single[k] for k in shared}
+    compared.update(shared)
+  assert {"train/policy_loss", "eval/success_rate", "eval/final_error_median"} <= compared
+  # A resume keeps it; another value, and the option on one run, are refused in one line.
+  code, _, err = _cli(["train", "--resume", tmp_path / "seq", "--population", "vmap"], capsys)
+  assert code == 2 and "--population vmap contradicts the run" in err, err
+  code, _, err = _cli([*alone, "--population", "sequential", "--runs-dir", tmp_path, "--name",
+                       "bad"], capsys)
+  assert code == 2 and len(err.strip().splitlines()) == 1, err
+  assert "population: got 'sequential' for one run" in err and "--seeds N" in err
+  code, _, err = _cli([*cli_pop[:-1], "scan", "--runs-dir", tmp_path, "--name", "bad"], capsys)
+  assert code == 2 and "population" in err and "sequential" in err, err
+  assert not (tmp_path / "bad").exists()

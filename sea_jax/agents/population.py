@@ -22,9 +22,15 @@ Metrics (`Trainer.chunk`, `Trainer.evaluate_params`): every metric of a member u
 `population/best_member` (highest success rate, then lowest median final error) and
 `population/solved_members` (members with TASK_SPEC's success rate, `evaluation.SOLVE_RATE`).
 
-Equality with the run alone: same keys, same env steps, same episodes; the float32 arithmetic
-agrees to rounding, not bitwise, on XLA:CPU (a batched reduction or product may sum in another
-order than the unbatched one; `tests/test_population.py` measures it).
+Equality with the run alone: same keys, same env steps, same episodes. Under `vmap` (the
+default, `batching="vmap"`) the float32 arithmetic agrees to rounding, not bitwise, on XLA:CPU
+(a batched reduction or product may sum in another order than the unbatched one).
+`batching="sequential"` runs the members one after another inside the same one program
+(`jax.lax.map` over the member axis: each member's chunk is the run alone's computation on its
+slice of the state), so a member ends bitwise equal to the run alone, and a screened
+evaluation screens each member on its own; it gives up the batched kernels, which on a CPU are
+worth little (the members' batched work runs at about the speed of one run each in turn: README,
+"Populations"). `tests/test_population.py` checks both.
 
 Sweeps: where an agent keeps settings in its state rather than as constants of its program
 (`Trainer.hyperparams`: PPO's learning rate, entropy cost, discount, GAE lambda, clip range,
@@ -57,6 +63,31 @@ from sea_jax.envs import evaluation
 
 MEMBER = "member/{i}/{name}"
 """Name of member `i`'s copy of metric `name`."""
+
+BATCHINGS = ("vmap", "sequential")
+"""How a population's program runs its members: side by side under `jax.vmap` (batched kernels;
+equal to the runs alone to float32 rounding), or one after another under `jax.lax.map` (bitwise
+the runs alone)."""
+
+
+def check_batching(batching: str) -> str:
+  """`batching` if it is one of `BATCHINGS`.
+
+  Raises:
+    ValueError: one line naming the bad value and the allowed ones.
+  """
+  if not isinstance(batching, str) or batching not in BATCHINGS:
+    raise ValueError(f"batching: got {batching!r}, expected one of {', '.join(BATCHINGS)}")
+  return batching
+
+
+def over_members(fn, batching: str = "vmap"):
+  """`fn(*args)` of one member as a function of the members' stacked `args` (leading axis):
+  `jax.vmap(fn)`, or for `batching="sequential"` `jax.lax.map` of it (the members one after
+  another in one program, each computed as alone)."""
+  if check_batching(batching) == "vmap":
+    return jax.vmap(fn)
+  return lambda *args: jax.lax.map(lambda one: fn(*one), args)
 
 
 def member(tree: Any, i: int) -> Any:
@@ -102,11 +133,14 @@ def evaluation_summary(stacked: Mapping[str, jax.Array]) -> dict[str, jax.Array]
   return out
 
 
-def vmap_evaluation(evaluate_fn):
+def members_evaluation(evaluate_fn, batching: str = "vmap"):
   """A population's `evaluate_fn(stacked params) -> metrics` from one member's (e.g.
-  `loop.task_spec_evaluation`): every member evaluated on the same episodes, one program."""
-  batched = jax.vmap(evaluate_fn)
-  return lambda params: evaluation_summary(batched(params))
+  `loop.task_spec_evaluation`): every member evaluated on the same episodes, one program
+  (`over_members`: batched under `vmap`, or one member after another; a screened evaluation
+  screens each member alone only then, since under `vmap` its loop runs every member's blocks
+  while any member goes on)."""
+  each = over_members(evaluate_fn, batching)
+  return lambda params: evaluation_summary(each(params))
 
 
 def member_keys(seeds: Sequence[int]) -> jax.Array:
@@ -182,8 +216,11 @@ def member_grid(seeds: Sequence[int], sweep: Optional[Mapping[str, Sequence[floa
 
 
 def make_population(trainer: loop.Trainer, seeds: Sequence[int],
-                    sweep: Optional[Mapping[str, Sequence[float]]] = None) -> loop.Trainer:
-  """A `loop.Trainer` whose state is the members' states side by side (see the module doc).
+                    sweep: Optional[Mapping[str, Sequence[float]]] = None,
+                    batching: str = "vmap") -> loop.Trainer:
+  """A `loop.Trainer` whose state is the members' states side by side (see the module doc),
+  stepped by one program that runs them under `jax.vmap` or, with `batching="sequential"`, one
+  after another (`over_members`; the state and its checkpoints are the same either way).
 
   `init(rng)` ignores `rng`: the members start from their seeds' keys, with their settings of
   `sweep` (`member_grid`; `trainer.set_hyperparams`). `make_policy`, `policy_env` and `nominal`
@@ -192,8 +229,10 @@ def make_population(trainer: loop.Trainer, seeds: Sequence[int],
   state (all members step alike); `config` is the trainer's.
 
   Raises:
-    ValueError: bad `seeds` (`check_seeds`) or `sweep` (`check_sweep`).
+    ValueError: bad `seeds` (`check_seeds`), `sweep` (`check_sweep`) or `batching`
+      (`check_batching`).
   """
+  check_batching(batching)
   members = member_grid(seeds, sweep, trainer.hyperparams)
   if dataclasses.is_dataclass(trainer.config):  # each value as the config would take it
     for name, values in (sweep or {}).items():
@@ -206,14 +245,14 @@ def make_population(trainer: loop.Trainer, seeds: Sequence[int],
   keys = member_keys(seeds)
   values = {name: jnp.asarray([m.hyperparams[name] for m in members], jnp.float32)
             for name in members[0].hyperparams}
-  chunk_all = jax.vmap(trainer.chunk)
-  evaluate_params = vmap_evaluation(trainer.evaluate_params)
+  chunk_all = over_members(trainer.chunk, batching)
+  evaluate_params = members_evaluation(trainer.evaluate_params, batching)
 
   def init_one(key, setting):
     state = trainer.init(key)
     return trainer.set_hyperparams(state, setting) if setting else state
 
-  init_all = jax.vmap(init_one)
+  init_all = over_members(init_one, batching)
 
   def init(rng: Optional[jax.Array] = None):
     del rng  # the members' own keys
@@ -246,7 +285,7 @@ def make_population(trainer: loop.Trainer, seeds: Sequence[int],
 
 def train(make_trainer, config, env, seeds: Sequence[int],
           progress_fn: Optional[loop.ProgressFn] = None, eval_env=None,
-          sweep: Optional[Mapping[str, Sequence[float]]] = None,
+          sweep: Optional[Mapping[str, Sequence[float]]] = None, batching: str = "vmap",
           ) -> tuple[Any, Any, dict[str, float]]:
   """Trains a population of `config` on `env`, one member per seed (and setting of `sweep`), in
   one program: the agents' `train` (`base.train`) for many seeds at once.
@@ -258,6 +297,6 @@ def train(make_trainer, config, env, seeds: Sequence[int],
     `(make_policy, params, metrics)`: a member's `make_policy`, the members' policy parameters
     stacked (numpy; `member(params, i)`), and the last chunk's and evaluation's metrics.
   """
-  pop = make_population(make_trainer(config, env, eval_env), seeds, sweep)
+  pop = make_population(make_trainer(config, env, eval_env), seeds, sweep, batching)
   state, metrics = loop.run_chunks(pop, progress_fn=progress_fn)
   return pop.make_policy, pop.policy_params(state), metrics

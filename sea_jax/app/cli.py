@@ -161,17 +161,25 @@ class TrainOptions:
   entropy_cost, discounting, gae_lambda, clipping_epsilon, vf_loss_coefficient, reward_scaling
   (each member starts from --<algo>.<field> replaced by its value). Members as with --seeds;
   eval's summary.json names the member's settings."""
+  population: Literal["vmap", "sequential"] = "vmap"
+  """How the program of --seeds/--sweep runs its members: vmap (side by side, batched kernels;
+  each member equals its run alone to float32 rounding) or sequential (one after another in the
+  same program: each member bitwise its run alone, and evaluations screened per member; on a CPU
+  about as fast, README "Populations")."""
 
   def __post_init__(self):
     _check_ints(self, (("checkpoint_every", 1), ("eval_episodes", 1), ("max_chunks", 1),
                        ("keep_checkpoints", 1), ("checkpoint", 0), ("seeds", 1)))
     parse_sweep(self.sweep)
+    if self.population != "vmap" and not self.seeds and not self.sweep:
+      raise ValueError(f"population: got {self.population!r} for one run; it says how a "
+                       "population's members run: add --seeds N or --sweep FIELD=V1,V2,...")
 
   def run_options(self) -> dict[str, Any]:
     """The options stored in the run's config (the others belong to one session only)."""
     return {"checkpoint_every": self.checkpoint_every, "keep_checkpoints": self.keep_checkpoints,
             "eval_episodes": self.eval_episodes, "tensorboard": self.tensorboard,
-            "seeds": self.seeds, "sweep": parse_sweep(self.sweep)}
+            "seeds": self.seeds, "sweep": parse_sweep(self.sweep), "population": self.population}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -63,7 +63,7 @@ seconds (and after its last chunk, on Ctrl-C and at `--max-chunks`): a kill -9 l
 about this much training."""
 """`sea-jax train --profile`'s output in the run directory (`agents.profiling.breakdown`)."""
 RUN_OPTIONS = {"checkpoint_every": None, "keep_checkpoints": 2, "eval_episodes": None,
-               "tensorboard": False, "seeds": None, "sweep": None}
+               "tensorboard": False, "seeds": None, "sweep": None, "population": "vmap"}
 """The run options stored in `config.json` (`run`), with their defaults."""
 
 
@@ -233,19 +233,26 @@ class Setup:
 
   def evaluate_fn(self, episodes: int, seed: int, screen: int = 0) -> Callable[[Any], Any]:
     """TASK_SPEC's evaluation of the policy parameters during training
-    (`loop.task_spec_evaluation`, every member at once for a population), on `episodes`
-    episodes from `seed`, screened by the first `screen` of them (not in a population: under
-    `vmap` every member's blocks run while any member's screen passes: 2.1x an unscreened
-    evaluation for 8 PPO members, README "Screened evaluations")."""
-    screen = screen if self.members is None else 0
+    (`loop.task_spec_evaluation`, every member in one program for a population), on `episodes`
+    episodes from `seed`, screened by the first `screen` of them (not in a vmapped population:
+    under `vmap` every member's blocks run while any member's screen passes: 2.1x an unscreened
+    evaluation for 8 PPO members, README "Screened evaluations"; a sequential one screens each
+    member on its own)."""
+    screen = screen if self.members is None or self.batching == "sequential" else 0
     target = base.screen_target(self.trainer.config)
 
     def build():
       fn = loop.task_spec_evaluation(self.eval_env, self.trainer.make_policy, episodes, seed,
                                      self.trainer.policy_env, screen=screen, target=target)
       # A population: every member on the same episodes, in one program.
-      return fn if self.members is None else population.vmap_evaluation(fn)
+      return fn if self.members is None else population.members_evaluation(fn, self.batching)
     return self.program(("evaluate", episodes, seed, screen, target), build)
+
+  @property
+  def batching(self) -> str:
+    """How a population's program runs its members (run option `population`:
+    `population.BATCHINGS`)."""
+    return self.spec.options.get("population") or "vmap"
 
   def policy_params(self, state: Any) -> Any:
     return self.trainer.policy_params(state)
@@ -291,6 +298,7 @@ def _setup_key(spec: RunSpec) -> str:
   return json.dumps({"algo": spec.algo, "env": runs.to_jsonable(spec.env),
                      "agent": runs.to_jsonable(spec.agent), "seeds": spec.options.get("seeds"),
                      "sweep": spec.options.get("sweep"),
+                     "population": spec.options.get("population") or "vmap",
                      "devices": [str(d) for d in jax.devices()], "files": files},
                     sort_keys=True, default=str)
 
@@ -362,7 +370,8 @@ def make_setup(spec: RunSpec) -> Setup:
     seeds = tuple(range(spec.agent.seed, spec.agent.seed + int(spec.options.get("seeds") or 1)))
     try:
       members = population.member_grid(seeds, sweep, trainer.hyperparams)
-      trainer = population.make_population(trainer, seeds, sweep)
+      trainer = population.make_population(trainer, seeds, sweep,
+                                           spec.options.get("population") or "vmap")
     except ValueError as e:
       raise ConfigError(f"--{e}") from None
   setup = Setup(spec=spec, train_env=train_env, eval_env=loop.full_length_env(train_env),
