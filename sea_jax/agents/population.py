@@ -28,9 +28,9 @@ default, `batching="vmap"`) the float32 arithmetic agrees to rounding, not bitwi
 `batching="sequential"` runs the members one after another inside the same one program
 (`jax.lax.map` over the member axis: each member's chunk is the run alone's computation on its
 slice of the state), so a member ends bitwise equal to the run alone, and a screened
-evaluation screens each member on its own; it gives up the batched kernels, which on a CPU are
-worth little (the members' batched work runs at about the speed of one run each in turn: README,
-"Populations"). `tests/test_population.py` checks both.
+evaluation screens each member on its own; it gives up the batched kernels (8 PPO or DDPG
+members on 2 CPU cores: 1.39x and 1.67x slower than under `vmap`, README "Populations").
+`tests/test_population.py` checks both.
 
 Sweeps: where an agent keeps settings in its state rather than as constants of its program
 (`Trainer.hyperparams`: PPO's learning rate, entropy cost, discount, GAE lambda, clip range,

@@ -164,8 +164,8 @@ class TrainOptions:
   population: Literal["vmap", "sequential"] = "vmap"
   """How the program of --seeds/--sweep runs its members: vmap (side by side, batched kernels;
   each member equals its run alone to float32 rounding) or sequential (one after another in the
-  same program: each member bitwise its run alone, and evaluations screened per member; on a CPU
-  about as fast, README "Populations")."""
+  same program: each member bitwise its run alone, and evaluations screened per member; 8
+  members train 1.4-1.7x slower than under vmap on 2 CPU cores, README "Populations")."""
 
   def __post_init__(self):
     _check_ints(self, (("checkpoint_every", 1), ("eval_episodes", 1), ("max_chunks", 1),
