@@ -20,7 +20,6 @@ _CACHE = os.environ.get("SEA_JAX_TEST_CACHE") or os.path.join(_base, "sea_jax", 
 if _CACHE == "fresh":
   _CACHE = tempfile.mkdtemp(prefix="sea_jax_xla_cache_")
 if _CACHE.strip().lower() in ("0", "off", "none", "false"):  # not a directory named "off"
-  _CACHE = None
   jax.config.update("jax_compilation_cache_dir", None)
 else:
   os.makedirs(_CACHE, exist_ok=True)

@@ -250,9 +250,8 @@ class Setup:
 
   @property
   def batching(self) -> str:
-    """How a population's program runs its members (run option `population`:
-    `population.BATCHINGS`)."""
-    return self.spec.options.get("population") or "vmap"
+    """How a population's program runs its members (`population_batching`)."""
+    return population_batching(self.spec)
 
   def policy_params(self, state: Any) -> Any:
     return self.trainer.policy_params(state)
@@ -286,6 +285,12 @@ def _agent_files(spec: RunSpec) -> list[str]:
           if isinstance(value, (str, os.PathLike)) and os.path.isfile(value)]
 
 
+def population_batching(spec: RunSpec) -> str:
+  """How a population's program runs its members: run option `population`
+  (`population.BATCHINGS`; "vmap" for a config written before the option existed)."""
+  return spec.options.get("population") or "vmap"
+
+
 def _setup_key(spec: RunSpec) -> str:
   """What a setup is built from: the algorithm, the env's and agent's configs, the population's
   size, the devices, and the size and time of a file the agent reads (a demonstration)."""
@@ -298,7 +303,7 @@ def _setup_key(spec: RunSpec) -> str:
   return json.dumps({"algo": spec.algo, "env": runs.to_jsonable(spec.env),
                      "agent": runs.to_jsonable(spec.agent), "seeds": spec.options.get("seeds"),
                      "sweep": spec.options.get("sweep"),
-                     "population": spec.options.get("population") or "vmap",
+                     "population": population_batching(spec),
                      "devices": [str(d) for d in jax.devices()], "files": files},
                     sort_keys=True, default=str)
 
@@ -370,8 +375,7 @@ def make_setup(spec: RunSpec) -> Setup:
     seeds = tuple(range(spec.agent.seed, spec.agent.seed + int(spec.options.get("seeds") or 1)))
     try:
       members = population.member_grid(seeds, sweep, trainer.hyperparams)
-      trainer = population.make_population(trainer, seeds, sweep,
-                                           spec.options.get("population") or "vmap")
+      trainer = population.make_population(trainer, seeds, sweep, population_batching(spec))
     except ValueError as e:
       raise ConfigError(f"--{e}") from None
   setup = Setup(spec=spec, train_env=train_env, eval_env=loop.full_length_env(train_env),
