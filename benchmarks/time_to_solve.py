@@ -93,16 +93,19 @@ always drives position mode (it is a reference generator for the env's internal 
 controller."""
 
 
-def env_config(agent: str, task: str, backend: str):
+def env_config(agent: str, task: str, backend: str,
+               overrides: Optional[dict[str, Any]] = None):
   """The env of a run: TASK_SPEC's task in the action mode of `ACTION_MODES` (position mode for
   the classical controller), on `backend`; a task with contacts (`insert`) always on MJX (the
-  fused backend refuses contacts)."""
+  fused backend refuses contacts); `overrides` (`--env-set FIELD=VALUE`, e.g.
+  `observe_time=False`) applied last, to the training and the evaluation env alike."""
   from sea_jax.envs import env as env_lib
   demo = agent == "dmp" or agent.startswith("demo_dpg")  # the DMP drives the position mode
   mode = "position" if agent == "classical" or demo else ACTION_MODES[task]
   if task in env_lib.CONTACT_TASKS:
     backend = "mjx"
-  return env_lib.EnvConfig(task=task, action_mode=mode, backend=backend)
+  config = env_lib.EnvConfig(task=task, action_mode=mode, backend=backend)
+  return with_overrides(config, overrides, "--env-set") if overrides else config
 
 
 def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = None):
@@ -155,15 +158,15 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   return with_overrides(config, overrides) if overrides else config
 
 
-def with_overrides(config, overrides: dict[str, Any]):
-  """`config` with `overrides` (`--set FIELD=VALUE` items; `a.b` names field `b` of the
-  dataclass in field `a`), each checked by the config's own validation."""
+def with_overrides(config, overrides: dict[str, Any], flag: str = "--set"):
+  """`config` with `overrides` (`--set FIELD=VALUE` items, or `flag`'s; `a.b` names field `b`
+  of the dataclass in field `a`), each checked by the config's own validation."""
   # Sequences arrive as JSON lists from the driver; the configs take tuples.
   overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
-  return _replace_fields(config, overrides)
+  return _replace_fields(config, overrides, flag=flag)
 
 
-def _replace_fields(config, overrides: dict[str, Any], prefix: str = ""):
+def _replace_fields(config, overrides: dict[str, Any], prefix: str = "", flag: str = "--set"):
   """`config` with `overrides` set; `a.b` names field `b` of the dataclass in field `a`."""
   fields = {f.name for f in dataclasses.fields(config)}
   nested: dict[str, dict[str, Any]] = {}
@@ -171,29 +174,30 @@ def _replace_fields(config, overrides: dict[str, Any], prefix: str = ""):
   for key, value in overrides.items():
     head, dot, rest = key.partition(".")
     if head not in fields:
-      raise ValueError(f"--set: {type(config).__name__} has no field {prefix + head!r}; "
+      raise ValueError(f"{flag}: {type(config).__name__} has no field {prefix + head!r}; "
                        f"its fields: {sorted(fields)}")
     if dot:
       if not dataclasses.is_dataclass(getattr(config, head)):
-        raise ValueError(f"--set: {prefix + head!r} is not a dataclass, so {prefix + key!r} "
+        raise ValueError(f"{flag}: {prefix + head!r} is not a dataclass, so {prefix + key!r} "
                          f"names nothing")
       nested.setdefault(head, {})[rest] = value
     else:
       flat[head] = value
   for head, sub in nested.items():
-    flat[head] = _replace_fields(getattr(config, head), sub, f"{prefix}{head}.")
+    flat[head] = _replace_fields(getattr(config, head), sub, f"{prefix}{head}.", flag)
   return dataclasses.replace(config, **flat)
 
 
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-  """`--set FIELD=VALUE` items as a dict; VALUE is a Python literal (`3`, `1e-3`, `(64, 64)`,
-  `None`) or else a string."""
+def parse_overrides(items: list[str], flag: str = "--set") -> dict[str, Any]:
+  """`--set FIELD=VALUE` items (or `flag`'s) as a dict; VALUE is a Python literal (`3`, `1e-3`,
+  `(64, 64)`, `None`) or else a string."""
   import ast
   out = {}
   for item in items:
     name, sep, text = item.partition("=")
     if not sep or not all(part.isidentifier() for part in name.split(".")):
-      raise ValueError(f"--set: got {item!r}, expected FIELD=VALUE, e.g. num_envs=256")
+      raise ValueError(f"{flag}: got {item!r}, expected FIELD=VALUE, e.g. "
+                       f"{'observe_time=False' if flag == '--env-set' else 'num_envs=256'}")
     try:
       out[name] = ast.literal_eval(text)
     except (ValueError, SyntaxError):
@@ -254,13 +258,14 @@ def worker(args: argparse.Namespace) -> None:
   curve.set(imported_s=curve.now(), jax_version=jax.__version__,
             device=str(jax.devices()[0].device_kind), num_devices=jax.device_count())
 
-  task_env = make.make_env(env_config(args.agent, args.task, args.backend))
+  env_overrides = json.loads(args.env_overrides)
+  task_env = make.make_env(env_config(args.agent, args.task, args.backend, env_overrides))
   curve.set(backend=task_env.config.backend)
   if args.agent == "classical":
     return _classical(curve, task_env)
 
   config = agent_config(args.agent, args.task, json.loads(args.overrides))
-  train_env = make.make_env(env_config(args.agent, args.task, args.backend))
+  train_env = make.make_env(env_config(args.agent, args.task, args.backend, env_overrides))
   module = agent_module(args.agent)
   if args.agent == "ppo_brax":
     curve.set(config=_jsonable(dataclasses.asdict(config)),
@@ -586,15 +591,17 @@ def run_one(agent: str, task: str, cap: float, eval_interval: float, backend: st
             curve_path: pathlib.Path, overrides: dict[str, Any], profile: bool = False,
             script: str = __file__, cpus: Optional[set[int]] = None,
             cache_dir: Optional[str] = None, eval_screen: int = 0,
-            eval_share: float = 0.0) -> dict[str, Any]:
+            eval_share: float = 0.0,
+            env_overrides: Optional[dict[str, Any]] = None) -> dict[str, Any]:
   """Starts the worker process of one run (`script --worker ...`, this one's by default) and
   waits for it (at most the cap and a grace, and a grace for compiles); `cpus` pins it to
   those CPU cores; `cache_dir` is the persistent compilation cache of a worker that uses one
-  (`SEA_JAX_CACHE_DIR`; off by default)."""
+  (`SEA_JAX_CACHE_DIR`; off by default); `env_overrides` the `--env-set` items of its envs."""
   start = time.time()
   cmd = [sys.executable, os.path.abspath(script), "--worker", "--agent", agent, "--task", task,
          "--cap", str(cap), "--eval-interval", str(eval_interval), "--backend", backend,
          "--curve", str(curve_path), "--overrides", json.dumps(overrides),
+         "--env-overrides", json.dumps(env_overrides or {}),
          "--start", repr(start), "--eval-screen", str(eval_screen), "--eval-share", str(eval_share)
          ] + (["--profile"] if profile else [])
   env = dict(os.environ)
@@ -657,6 +664,10 @@ def main(argv: Optional[list[str]] = None) -> int:
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                       help="override a field of the agents' configs (repeatable), e.g. "
                            "--set num_envs=256 --set 'hidden_sizes=(64, 64)'")
+  parser.add_argument("--env-set", action="append", default=[], metavar="FIELD=VALUE",
+                      help="override a field of the runs' env config (sea_jax.envs.env.EnvConfig,"
+                           " training and evaluation alike; repeatable), e.g. "
+                           "--env-set observe_time=False")
   # Worker arguments (one run, started by the driver).
   parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
   parser.add_argument("--agent", help=argparse.SUPPRESS)
@@ -664,6 +675,7 @@ def main(argv: Optional[list[str]] = None) -> int:
   parser.add_argument("--curve", help=argparse.SUPPRESS)
   parser.add_argument("--start", type=float, default=None, help=argparse.SUPPRESS)
   parser.add_argument("--overrides", default="{}", help=argparse.SUPPRESS)
+  parser.add_argument("--env-overrides", default="{}", help=argparse.SUPPRESS)
   args = parser.parse_args(argv)
   if args.worker:
     worker(args)
@@ -684,9 +696,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     overrides = parse_overrides(args.set)
     if "seed" in overrides:
       raise ValueError("--set seed=...: the training seeds are --seeds")
+    env_overrides = parse_overrides(args.env_set, "--env-set")
     for a in agents:
       for t in tasks:
         agent_config(a, t, overrides)
+        env_config(a, t, args.backend, env_overrides)
   except (ValueError, TypeError) as e:
     parser.error(str(e))
   out = pathlib.Path(args.out)
@@ -728,11 +742,13 @@ def main(argv: Optional[list[str]] = None) -> int:
         **overrides, **({} if seed is None else {"seed": seed})}
     run = run_one(agent, task, args.cap, args.eval_interval, args.backend,
                   work / f"{agent}_{task}_{seed}.json", run_overrides, args.profile, cpus=cpus,
-                  eval_screen=args.eval_screen, eval_share=args.eval_share)
+                  eval_screen=args.eval_screen, eval_share=args.eval_share,
+                  env_overrides=env_overrides)
     run["seed"] = seed
     run["load_before"], run["load_after"] = load, _load()
     run["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
     run["overrides"] = run_overrides
+    run["env_overrides"] = env_overrides
     run["cpus"] = None if cpus is None else sorted(cpus)
     row = summarize(run)
     print(f"  {agent} on {task}, seed {seed}: solved={row['solved']} "

@@ -10,6 +10,7 @@ hand-worked returns, and DDPG's evaluation on a `SeaEnv` against TASK_SPEC's eva
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -77,6 +78,22 @@ def test_layout_needs_an_episode_length():
   layout = base.make_layout(ddpg.DDPGConfig(episode_length=30), env)
   assert layout.episode_length == 30 and layout.num_devices == jax.device_count()
   assert layout.local(64) == 64 // jax.device_count()
+
+
+def test_layout_warns_where_a_shorter_time_limit_meets_an_observed_time():
+  # The eval env observes t / T over its 500 steps; 250-step training episodes never show the
+  # policy t / T > 0.5 (PPO on reach ended at 2% success so): a warning names the fix.
+  env = env_lib.SeaEnv(env_lib.EnvConfig(task="reach"))
+  with pytest.warns(UserWarning, match=r"episode_length: 250 training steps against the "
+                    r"evaluation's 500.*EnvConfig\(observe_time=False\)"):
+    layout = base.make_layout(ddpg.DDPGConfig(episode_length=250), env)
+  assert layout.episode_length == 250 and layout.eval_env.episode_length == 500
+  still = env_lib.SeaEnv(env_lib.EnvConfig(task="reach", observe_time=False))
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")  # no warning: the time is not observed, or the lengths agree
+    base.make_layout(ddpg.DDPGConfig(episode_length=250), still)
+    base.make_layout(ddpg.DDPGConfig(episode_length=500), env)
+    base.make_layout(ddpg.DDPGConfig(), env)
 
 
 def test_layout_refuses_more_devices_than_exist():

@@ -64,6 +64,17 @@ def test_unknown_or_bad_fields_name_themselves(tts):
     tts.agent_config("ddpg", "reach", {"num_envs": -1})
 
 
+def test_env_overrides_reach_the_training_and_evaluation_env_config(tts):
+  over = tts.parse_overrides(["observe_time=False", "kp=150.0"], "--env-set")
+  config = tts.env_config("ddpg", "seed", "fused", over)
+  assert (config.observe_time, config.kp, config.action_mode) == (False, 150.0, "torque")
+  assert tts.env_config("ddpg", "seed", "fused").observe_time  # the default observes it
+  with pytest.raises(ValueError, match="--env-set: EnvConfig has no field 'bogus'"):
+    tts.env_config("ppo", "reach", "fused", {"bogus": 1})
+  with pytest.raises(ValueError, match="--env-set: got 'observe_time', expected FIELD=VALUE"):
+    tts.parse_overrides(["observe_time"], "--env-set")
+
+
 def test_driver_rejects_bad_flags_before_any_run(tts, tmp_path, capsys):
   out = tmp_path / "result.json"
   out.write_text("earlier results")
@@ -72,6 +83,9 @@ def test_driver_rejects_bad_flags_before_any_run(tts, tmp_path, capsys):
   assert e.value.code == 2 and "bogus" in capsys.readouterr().err
   with pytest.raises(SystemExit):
     tts.main(["--agents", "a2c", "--out", str(out)])
+  with pytest.raises(SystemExit) as e:
+    tts.main(["--agents", "ppo", "--env-set", "observe_time=maybe", "--out", str(out)])
+  assert e.value.code == 2 and "observe_time: got 'maybe'" in capsys.readouterr().err
   assert out.read_text() == "earlier results"
 
 

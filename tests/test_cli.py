@@ -361,6 +361,26 @@ def test_bench_without_the_repository_is_a_clear_error(tmp_path, monkeypatch, ca
   assert "throughput.py" in line and "pip install -e ." in line
 
 
+def test_a_warning_of_the_library_is_one_line_and_the_command_goes_on(monkeypatch, capsys):
+  # E.g. `base.warn_time_observed`, where `--ddpg.episode-length` is shorter than the evaluation
+  # and the env observes t / T: one `sea-jax train: warning: ...` line, not Python's two with a
+  # source path, and the command's own exit code.
+  import warnings
+
+  def train(rest, context):
+    warnings.warn("episode_length: 350 training steps against the evaluation's 700,\n whose ...",
+                  stacklevel=2)
+    return 0
+
+  monkeypatch.setitem(cli.COMMANDS, "train", train)
+  before = warnings.showwarning
+  code, _, err = _run(["train"], capsys)
+  assert code == 0
+  assert err.splitlines() == ["sea-jax train: warning: episode_length: 350 training steps "
+                              "against the evaluation's 700, whose ..."]
+  assert warnings.showwarning is before  # restored after the command
+
+
 def test_a_failing_benchmark_script_is_one_line(tmp_path, monkeypatch, capfd):
   # The script fails in its own code (here: a deliberate ZeroDivisionError after printing part
   # of its table): one line naming it and its last error, exit code 2, no traceback; --debug

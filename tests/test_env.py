@@ -220,6 +220,23 @@ def test_observation_slices(env):
     assert np.abs(x).min(axis=1).max() > 1e-3 and np.abs(x).max() > 1e-2
 
 
+def test_observe_time_false_holds_the_elapsed_fraction_at_zero():
+  """`observe_time=False`: entry 21 is 0 at every step (a stationary observation), every other
+  entry is the default env's; the default observes t / T."""
+  timed = env_lib.SeaEnv(env_lib.EnvConfig(task="reach", episode_length=20))
+  still = env_lib.SeaEnv(env_lib.EnvConfig(task="reach", episode_length=20, observe_time=False))
+  q0, goal = jnp.array([0.3, -0.4, 0.6]), jnp.array([-1.0, 0.5, -0.2])
+  a, b = timed.reset_to(q0, goal), still.reset_to(q0, goal)
+  action = jnp.array([0.2, -0.3, 0.4])
+  for k in range(1, 4):
+    a, b = timed.step(a, action), still.step(b, action)
+    np.testing.assert_allclose(a.obs[21], k / 20, atol=1e-6)
+    assert b.obs[21] == 0.0 and b.obs.shape == (env_lib.OBS_SIZE,)
+    np.testing.assert_array_equal(b.obs[:21], a.obs[:21])
+  with pytest.raises(ValueError, match="observe_time: got 0, expected True or False"):
+    env_lib.EnvConfig(observe_time=0)
+
+
 def test_no_recompilation_on_second_call(env):
   traces = []
 

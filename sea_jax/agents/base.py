@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+import warnings
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import jax
@@ -259,8 +260,27 @@ def make_layout(config: RunConfig, env: Env, eval_env: Optional[Env] = None,
   if not isinstance(episode_length, int) or isinstance(episode_length, bool) or episode_length < 1:
     raise ValueError(f"episode_length: got None and the env has no integer `episode_length`; "
                      f"set {type(config).__name__}.episode_length")
+  eval_env = eval_env or loop.full_length_env(env)
+  warn_time_observed(config.episode_length, eval_env)
   return Layout(mesh=mesh, num_devices=num_devices, episode_length=episode_length,
-                eval_env=eval_env or loop.full_length_env(env))
+                eval_env=eval_env)
+
+
+def warn_time_observed(episode_length: Optional[int], eval_env: Env) -> None:
+  """Warns where a training time limit (`RunConfig.episode_length`) differs from the episodes
+  of an eval env that observes the elapsed fraction `t / T` (`EnvConfig.observe_time`): the
+  policy would meet fractions in evaluation that it never trained on (session 25: PPO on `reach`
+  with 200-step training episodes ended at 2% success after 23 M env steps, where the task's
+  500-step episodes solve it after about 5 M; README, "Shorter training episodes")."""
+  env_config = getattr(eval_env, "config", None)
+  eval_length = getattr(eval_env, "episode_length", None)
+  if (episode_length is None or not getattr(env_config, "observe_time", False)
+      or episode_length == eval_length):
+    return
+  warnings.warn(f"episode_length: {episode_length} training steps against the evaluation's "
+                f"{eval_length}, whose observation holds the elapsed fraction t/T: the policy "
+                "meets fractions in evaluation it never trained on; "
+                "EnvConfig(observe_time=False) holds it at 0", stacklevel=3)
 
 
 def check_stepping(config: OffPolicyConfig, layout: Layout, capacity: int) -> None:

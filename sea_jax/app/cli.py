@@ -41,6 +41,7 @@ import re
 import subprocess
 import sys
 import time
+import warnings
 from typing import Annotated, Any, Callable, Literal, Optional, Sequence
 
 import tyro
@@ -307,7 +308,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if command not in COMMANDS:
       raise CliError(f"unknown command {command!r} (choose from {', '.join(COMMANDS)}; see "
                      f"{PROG} --help)")
-    code = COMMANDS[command](rest, context)
+    with warnings.catch_warnings():  # the library's warnings as one line each, as errors are
+      warnings.showwarning = functools.partial(_show_warning, prog)
+      code = COMMANDS[command](rest, context)
   except _HelpShown:
     code = EXIT_OK
   except KeyboardInterrupt:
@@ -388,6 +391,12 @@ def _usage() -> str:
 
 def _error(prog: str, message: str) -> None:
   print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
+
+
+def _show_warning(prog: str, message, category, filename, lineno, file=None, line=None) -> None:
+  """`warnings.showwarning` of a command: `<prog>: warning: <message>`, one line on stderr."""
+  del category, filename, lineno, line
+  print(f"{prog}: warning: {_one_line(str(message), 600)}", file=file or sys.stderr, flush=True)
 
 
 def _one_line(text: str, limit: int = 400) -> str:

@@ -21,7 +21,7 @@ Observation (`[22]`, every entry O(1)):
 | 12:15   | spring torque `spring(theta - q) / torque_limit`            |
 | 15:18   | motor velocity `theta' / 10`, rad/s                         |
 | 18:21   | goal `g / half_width(B)` (B the reach box of TASK_SPEC)     |
-| 21      | elapsed fraction of the episode, `t / T`                    |
+| 21      | elapsed fraction of the episode, `t / T` (0 with `observe_time=False`) |
 
 Actions (`[3]` in [-1, 1]; NaN becomes 0, values outside are clipped, both counted in metrics):
 - `torque`: motor torque `tau_m = torque_limit * a`, held for the control step.
@@ -245,6 +245,13 @@ class EnvConfig:
   """Reward of the step on which the physics blew up."""
   insert: InsertConfig = dataclasses.field(default_factory=InsertConfig)
   """Settings of the `insert` task (ignored by the other tasks)."""
+  observe_time: bool = True
+  """Observe the elapsed fraction of the episode `t / T` (entry 21). False: the entry is held at
+  0, so that the observation is stationary, a state feedback's; then a learner may train on
+  episodes shorter than the task's (the agent configs' `episode_length`, a truncation it
+  bootstraps through) and still meet, in the task's full-length evaluation, only observations it
+  trained on. With the fraction observed, a shorter training time limit shows the policy
+  fractions in evaluation it never saw (`RunConfig.episode_length` warns)."""
 
   def __post_init__(self):
     validate.choice("task", self.task, TASKS)
@@ -260,6 +267,8 @@ class EnvConfig:
     for name in ("kp", "kd", "max_speed"):
       validate.real(name, getattr(self, name), low=0, low_open=True)
     validate.real("blowup_penalty", self.blowup_penalty)
+    if not isinstance(self.observe_time, bool):
+      raise ValueError(f"observe_time: got {self.observe_time!r}, expected True or False")
     if not isinstance(self.arm, model_lib.ArmConfig):
       raise ValueError(f"arm: got {type(self.arm).__name__}, expected sea_jax.sim.model.ArmConfig")
     if not isinstance(self.reward_scales, RewardScales):
@@ -626,6 +635,8 @@ class SeaEnv(Env):
     s = self.joint_state(data)
     q = s["q"]
     frac = self.step_index(data).astype(float) / self.config.horizon
+    if not self.config.observe_time:
+      frac = jnp.zeros_like(frac)
     sin_q, cos_q = scalar.sincos(q)  # vectorized polynomials; XLA:CPU's sin/cos are libm calls
     return jnp.concatenate([
         wrap_error(q, goal), sin_q, cos_q, VELOCITY_SCALE * s["qvel"],
