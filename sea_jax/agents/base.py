@@ -279,8 +279,9 @@ def warn_time_observed(episode_length: Optional[int], eval_env: Env) -> None:
     return
   warnings.warn(f"episode_length: {episode_length} training steps against the evaluation's "
                 f"{eval_length}, whose observation holds the elapsed fraction t/T: the policy "
-                "meets fractions in evaluation it never trained on; "
-                "EnvConfig(observe_time=False) holds it at 0", stacklevel=3)
+                "meets fractions in evaluation it never trained on; EnvConfig(observe_time=False) "
+                "(sea-jax train --env.no-observe-time) holds it at 0",
+                stacklevel=3)
 
 
 def check_stepping(config: OffPolicyConfig, layout: Layout, capacity: int) -> None:
