@@ -108,7 +108,7 @@ def test_summary_row_is_the_first_solving_evaluation(tts):
 def test_merge_replaces_only_the_rerun_rows(tts, tmp_path, monkeypatch):
   def fake_run(success):
     def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
-              cpus=None, eval_screen=0, eval_share=0.0):
+              cpus=None, eval_screen=0, eval_share=0.0, env_overrides=None):
       return {"agent": agent, "task": task, "status": "ok", "curve": [dict(
           wall_s=10.0, env_steps=1, success_rate=success, final_error_median=0.01)]}
     return run_one
@@ -161,11 +161,12 @@ def test_only_a_whole_evaluation_solves_and_is_the_best(tts):
 def test_seeds_run_one_process_each_and_the_row_is_their_median_and_range(tts, tmp_path,
                                                                            monkeypatch):
   times = {0: 30.0, 1: 50.0, 2: None}  # seed 2 never solves
-  seen = []
+  seen, envs = [], []
 
   def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
-              cpus=None, eval_screen=0, eval_share=0.0):
+              cpus=None, eval_screen=0, eval_share=0.0, env_overrides=None):
     seen.append((agent, overrides.get("seed")))
+    envs.append(env_overrides)
     t = times[overrides["seed"]] if agent != "classical" else 1.0
     curve = [dict(wall_s=t or 60.0, env_steps=int(10 * (t or 60)), success_rate=0.95 if t else
                   0.5, final_error_median=0.01 if t else 0.2)]
@@ -183,6 +184,13 @@ def test_seeds_run_one_process_each_and_the_row_is_their_median_and_range(tts, t
   assert ppo["time_to_solve_s_range"] == [30.0, None]  # one seed did not solve
   assert ppo["env_steps"] == 500 and ppo["env_steps_range"] == [300, 600]
   assert [r["seed"] for r in result["seed_rows"] if r["agent"] == "ppo"] == [0, 1, 2]
+  assert envs == [{}] * 4
+  # --env-set reaches every run's envs and its record.
+  envs.clear()
+  assert tts.main(["--agents", "ppo", "--tasks", "seed", "--seeds", "0", "--no-classical",
+                   "--env-set", "observe_time=False", "--out", str(out)]) == 0
+  assert envs == [{"observe_time": False}]
+  assert json.loads(out.read_text())["runs"][0]["env_overrides"] == {"observe_time": False}
   # Seeds are validated before any run; a seed in --set is refused (it is --seeds).
   seen.clear()
   for bad in (["--seeds", "0,x"], ["--seeds", "1,1"], ["--seeds", "-1"], ["--set", "seed=3"]):
@@ -212,7 +220,7 @@ def test_profile_asks_each_run_for_its_breakdown_and_prints_the_table(tts, tmp_p
                            "other": 0.1, "host": 0.1, "evaluation": 0.5}}
 
   def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
-              cpus=None, eval_screen=0, eval_share=0.0):
+              cpus=None, eval_screen=0, eval_share=0.0, env_overrides=None):
     asked.append(profile)
     return {"agent": agent, "task": task, "status": "ok", "breakdown": breakdown, "curve": [
         dict(wall_s=10.0, env_steps=1, success_rate=1.0, final_error_median=0.01)]}
@@ -275,7 +283,7 @@ def test_insert_runs_on_mjx_and_its_rows_carry_the_peak_contact_force(tts, tmp_p
   seen = []
 
   def run_one(agent, task, cap, eval_interval, backend, curve_path, overrides, profile,
-              cpus=None, eval_screen=0, eval_share=0.0):
+              cpus=None, eval_screen=0, eval_share=0.0, env_overrides=None):
     seen.append((overrides["seed"], frozenset(cpus)))
     time.sleep(0.3)  # long enough for the runs to overlap, so both cores are in use
     curve = [dict(wall_s=w, env_steps=100 * w, success_rate=0.1 * w,
