@@ -439,11 +439,13 @@ def _jsonable(tree: Any) -> Any:
 
 
 def episode_length(run: dict[str, Any]) -> int:
-  """Env steps of one training episode of a run (its env config's, or its task's default)."""
+  """Env steps of one training episode of a run: the agent config's time limit
+  (`RunConfig.episode_length`, `--set episode_length=L`), else its env config's, else its task's
+  default."""
   from sea_jax.envs import env as env_lib
   config = run.get("env_config") or {}
-  return config.get("episode_length") or env_lib.TASK_EPISODE_LENGTH[config.get("task",
-                                                                                 run["task"])]
+  return ((run.get("config") or {}).get("episode_length") or config.get("episode_length")
+          or env_lib.TASK_EPISODE_LENGTH[config.get("task", run["task"])])
 
 
 def summarize(run: dict[str, Any]) -> dict[str, Any]:

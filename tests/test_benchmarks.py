@@ -99,6 +99,8 @@ def test_summary_row_is_the_first_solving_evaluation(tts):
   assert row["solved"] and row["time_to_solve_s"] == 30.0 and row["env_steps"] == 200
   assert row["episodes"] == 200 / 500  # reach: 500 env steps an episode (TASK_SPEC)
   assert tts.summarize({**run, "env_config": {"episode_length": 50}})["episodes"] == 4
+  # A training time limit of the agent's (shorter episodes) counts its own episodes.
+  assert tts.summarize({**run, "config": {"episode_length": 100}})["episodes"] == 2
   assert row["best_success_rate"] == 0.95 and row["mjx_check_success_rate"] == 0.93
   unsolved = tts.summarize({**run, "curve": run["curve"][:1]})
   assert not unsolved["solved"] and unsolved["time_to_solve_s"] is None
