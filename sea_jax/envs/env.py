@@ -251,7 +251,7 @@ class EnvConfig:
   episodes shorter than the task's (the agent configs' `episode_length`, a truncation it
   bootstraps through) and still meet, in the task's full-length evaluation, only observations it
   trained on. With the fraction observed, a shorter training time limit shows the policy
-  fractions in evaluation it never saw (`RunConfig.episode_length` warns)."""
+  fractions in evaluation it never saw (`sea_jax.agents.base.make_layout` warns)."""
 
   def __post_init__(self):
     validate.choice("task", self.task, TASKS)
