@@ -188,16 +188,16 @@ def _replace_fields(config, overrides: dict[str, Any], prefix: str = "", flag: s
   return dataclasses.replace(config, **flat)
 
 
-def parse_overrides(items: list[str], flag: str = "--set") -> dict[str, Any]:
-  """`--set FIELD=VALUE` items (or `flag`'s) as a dict; VALUE is a Python literal (`3`, `1e-3`,
-  `(64, 64)`, `None`) or else a string."""
+def parse_overrides(items: list[str], flag: str = "--set",
+                    example: str = "num_envs=256") -> dict[str, Any]:
+  """`--set FIELD=VALUE` items (or `flag`'s, `example` the item its error shows) as a dict; VALUE
+  is a Python literal (`3`, `1e-3`, `(64, 64)`, `None`) or else a string."""
   import ast
   out = {}
   for item in items:
     name, sep, text = item.partition("=")
     if not sep or not all(part.isidentifier() for part in name.split(".")):
-      raise ValueError(f"{flag}: got {item!r}, expected FIELD=VALUE, e.g. "
-                       f"{'observe_time=False' if flag == '--env-set' else 'num_envs=256'}")
+      raise ValueError(f"{flag}: got {item!r}, expected FIELD=VALUE, e.g. {example}")
     try:
       out[name] = ast.literal_eval(text)
     except (ValueError, SyntaxError):
@@ -698,7 +698,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     overrides = parse_overrides(args.set)
     if "seed" in overrides:
       raise ValueError("--set seed=...: the training seeds are --seeds")
-    env_overrides = parse_overrides(args.env_set, "--env-set")
+    env_overrides = parse_overrides(args.env_set, "--env-set", "observe_time=False")
     for a in agents:
       for t in tasks:
         agent_config(a, t, overrides)
