@@ -228,7 +228,7 @@ def test_chunk_ab_measures_populations_beside_one_run():
 
 @pytest.mark.parametrize("argv, expected", [
     (["--variant", "members=0"], "--variant: members: got 0, expected an integer >= 1"),
-    (["--variant", "members=2;batching=scan"], "--variant: batching: got 'scan', expected one of"),
+    (["--variant", "members=2;batching=scan"], "--variant: batching: got 'scan', allowed"),
     (["--variant", "batching=vmap"], "batching is a population's: add members=N"),
     (["--variant", "nonsense=3"], "--variant: PPOConfig has no field 'nonsense'"),
     (["--task", "seed", "--variant", "num_envs=0"], "num_envs: got 0"),

@@ -46,6 +46,24 @@ def test_overrides_parse_literals_and_reach_the_config(tts):
       "ddpg", "reach").steps_per_chunk
 
 
+def test_seed_trains_the_registered_learners_on_shorter_episodes_without_the_time(tts):
+  # PPO, SAC, DDPG and TD3 train `seed` on `base.SHORT_EPISODES` (360 of 700 steps) with the
+  # elapsed time unobserved, as `sea-jax train` starts them; the evaluation env keeps 700 steps.
+  from sea_jax.agents import base
+  from sea_jax.envs import make
+  for agent in ("ppo", "sac", "ddpg", "td3"):
+    assert tts.agent_config(agent, "seed").episode_length == base.SHORT_EPISODES["seed"] == 360
+    assert tts.agent_config(agent, "reach").episode_length is None
+    env = tts.env_config(agent, "seed", "fused")
+    assert not env.observe_time and make.make_env(env).episode_length == 700
+  # `--set` still wins, and the rows measured otherwise keep the full episodes and the time.
+  assert tts.agent_config("ddpg", "seed", {"episode_length": 700}).episode_length == 700
+  for agent in ("ddpg_guided", "ppo_brax", "demo_dpg", "classical"):
+    assert tts.short_episodes(agent, "seed") == ({}, {})
+    assert tts.env_config(agent, "seed", "fused").observe_time
+  assert tts.agent_config("ddpg_guided", "seed").episode_length is None
+
+
 @pytest.mark.parametrize("items, match", [
     (["num_envs"], "FIELD=VALUE"), (["=3"], "FIELD=VALUE"), (["2x=3"], "FIELD=VALUE")])
 def test_malformed_overrides_are_refused(tts, items, match):
@@ -65,10 +83,12 @@ def test_unknown_or_bad_fields_name_themselves(tts):
 
 
 def test_env_overrides_reach_the_training_and_evaluation_env_config(tts):
-  over = tts.parse_overrides(["observe_time=False", "kp=150.0"], "--env-set")
+  over = tts.parse_overrides(["observe_time=True", "kp=150.0"], "--env-set")
   config = tts.env_config("ddpg", "seed", "fused", over)
-  assert (config.observe_time, config.kp, config.action_mode) == (False, 150.0, "torque")
-  assert tts.env_config("ddpg", "seed", "fused").observe_time  # the default observes it
+  assert (config.observe_time, config.kp, config.action_mode) == (True, 150.0, "torque")
+  # `seed`'s learners train on shorter episodes with the time unobserved; `reach` observes it.
+  assert not tts.env_config("ddpg", "seed", "fused").observe_time
+  assert tts.env_config("ddpg", "reach", "fused").observe_time
   with pytest.raises(ValueError, match="--env-set: EnvConfig has no field 'bogus'"):
     tts.env_config("ppo", "reach", "fused", {"bogus": 1})
   with pytest.raises(ValueError, match="--env-set: got 'observe_time', expected FIELD=VALUE"):

@@ -290,6 +290,44 @@ def test_torque_mode_starts_from_the_agents_torque_settings(monkeypatch, capsys)
   assert position.num_updates_per_batch == ppo.PPOConfig().num_updates_per_batch
 
 
+def test_seed_starts_the_learners_on_shorter_episodes_without_the_time(monkeypatch):
+  # `--task seed` starts PPO, SAC, DDPG and TD3 on `base.SHORT_EPISODES` (360 of 700 steps) with
+  # the elapsed time unobserved (what the time-to-solve table trains `seed` with); `reach` and
+  # demo-dpg keep the full episodes and the time; flags still win, with the warning where the
+  # time is observed again.
+  from sea_jax.agents import base
+  specs = []
+
+  class Captured(Exception):
+    pass
+
+  def capture(spec, *args, **kwargs):
+    specs.append(spec)
+    raise Captured
+
+  monkeypatch.setattr(session, "TrainSession", capture)
+  argvs = [["--algo", a, "--task", "seed", "--env.action-mode", "torque"]
+           for a in ("ppo", "sac", "ddpg", "td3")]
+  argvs += [["--algo", "ppo", "--task=seed"], ["--algo", "ddpg", "--task", "reach"],
+            ["--algo", "ddpg"], ["--algo", "demo-dpg", "--task", "seed"],
+            ["--algo", "ddpg", "--task", "seed", "--ddpg.episode-length", "700"],
+            ["--algo", "ppo", "--task", "seed", "--env.observe-time"]]
+  for argv in argvs:
+    with pytest.raises(Captured):
+      cli.cmd_train(argv, cli._Context())
+  *short, short_eq, reach, default, demo, full, observed = specs
+  for spec in (*short, short_eq):
+    assert spec.task == "seed" and spec.agent.episode_length == base.SHORT_EPISODES["seed"] == 360
+    assert not spec.env.observe_time
+    # The time limit falls on a decision in both action modes (PPO holds 20 in position mode).
+    assert spec.agent.episode_length % spec.agent.action_repeat == 0
+  assert short[0].agent.action_repeat == 5 and short_eq.agent.action_repeat == 20
+  for spec in (reach, default, demo):
+    assert spec.agent.episode_length is None and spec.env.observe_time
+  assert (full.agent.episode_length, full.env.observe_time) == (700, False)
+  assert (observed.agent.episode_length, observed.env.observe_time) == (360, True)
+
+
 def test_a_demo_dpg_run_is_evaluated_beside_its_dmp_alone(tmp_path, capsys):
   from sea_jax.app import evaluate
   small = ["--demo-dpg.num-envs", 8, "--demo-dpg.steps-per-chunk", 4, "--demo-dpg.batch-size", 8,

@@ -118,7 +118,7 @@ def test_a_sequential_member_is_bitwise_the_run_alone(runs, sequential):
       np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-5)
   assert _max_difference(population.member(together, 0), alone) > 1e-2
   assert _max_difference(population.member(together, 3), alone) > 1e-3
-  with pytest.raises(ValueError, match=r"^batching: got 'map', expected one of vmap, sequen"):
+  with pytest.raises(ValueError, match=r"^batching: got 'map', allowed \('vmap', 'sequential'\)$"):
     population.make_population(trainer, (0, 1), batching="map")
 
 

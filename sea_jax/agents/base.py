@@ -9,6 +9,8 @@ way lives here, once:
   `eval_every`, `eval_episodes`, `eval_seed`, `stop_success_rate`, `num_devices`.
 - `make_layout(config, env, eval_env, per_device)`: the device mesh (`parallel.make_mesh`), the
   per-device split of the global sizes, the training episode length and the evaluation env.
+- `SHORT_EPISODES`, `short_episodes(task)`: the training time limit (and the unobserved time)
+  that `sea-jax train` and the time-to-solve table train a task's learners with.
 - `check_stepping(config, layout, capacity)`: the replay capacity and action repeat of an agent
   that steps and resets its envs itself (DDPG/TD3, demo-dpg).
 - `device_rng(rng)`: inside the per-device code, a key of this device's own.
@@ -24,7 +26,7 @@ env step, batch and replay sizes), `make_learn` (the gradient steps once learnin
 and `learning_means` (their metrics over a chunk).
 
 Public API:
-  `RunConfig`, `OffPolicyConfig`, `Layout`, `make_layout`, `check_stepping`, `device_rng`, `Agent`,
+  `RunConfig`, `OffPolicyConfig`, `SHORT_EPISODES`, `short_episodes`, `Layout`, `make_layout`, `check_stepping`, `device_rng`, `Agent`,
   `build_trainer`, `generic_evaluation`, `Repeated`, `repeat_step`, `make_learn`,
   `learning_means`, `train`.
 """
@@ -34,8 +36,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+import types
 import warnings
-from typing import Any, Callable, NamedTuple, Optional, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -264,6 +267,30 @@ def make_layout(config: RunConfig, env: Env, eval_env: Optional[Env] = None,
   warn_time_observed(config.episode_length, eval_env)
   return Layout(mesh=mesh, num_devices=num_devices, episode_length=episode_length,
                 eval_env=eval_env)
+
+
+SHORT_EPISODES: Mapping[str, int] = types.MappingProxyType({"seed": 360})
+"""Training time limits (env steps) of the tasks whose learners train on shorter episodes than
+TASK_SPEC's evaluation runs: `seed` on 360 of its 700 control steps (about half, and a multiple of
+every usual `action_repeat`: 1-6, 8, 10, 12, 15, 20). Its start is always the same, so
+half-length episodes show a learner twice the swing-ups per env step and half the holding;
+measured over training seeds 0-2 (sessions 25-26; README, "Shorter training episodes"), DDPG,
+TD3, SAC and PPO solve `seed` after about 0.6x the env steps of the full episodes. Not on
+`reach` (random starts and goals already vary every episode: PPO needed 0.87x, SAC and DDPG
+more). The evaluation keeps the task's episodes, the 256 of them and the success test."""
+
+
+def short_episodes(task: str) -> tuple[dict[str, Any], dict[str, Any]]:
+  """`(env fields, agent fields)` of the shorter training episodes of `task` (`SHORT_EPISODES`):
+  the agent's `episode_length`, and `observe_time=False` for the env, since a policy trained on
+  the first half of the episodes with the elapsed fraction `t / T` observed never sees the
+  fractions of the second half that every evaluation reaches (`warn_time_observed`). `({}, {})`
+  for a task that trains on its full episodes. `sea-jax train` starts PPO, SAC, DDPG and TD3 from
+  them (`registry.Algo.short_episodes`), as the time-to-solve benchmark does."""
+  length = SHORT_EPISODES.get(task)
+  if length is None:
+    return {}, {}
+  return {"observe_time": False}, {"episode_length": length}
 
 
 def warn_time_observed(episode_length: Optional[int], eval_env: Env) -> None:

@@ -60,6 +60,7 @@ import numpy as np
 
 from sea_jax.agents import loop
 from sea_jax.envs import evaluation
+from sea_jax.sim import validate
 
 MEMBER = "member/{i}/{name}"
 """Name of member `i`'s copy of metric `name`."""
@@ -76,8 +77,7 @@ def check_batching(batching: str) -> str:
   Raises:
     ValueError: one line naming the bad value and the allowed ones.
   """
-  if not isinstance(batching, str) or batching not in BATCHINGS:
-    raise ValueError(f"batching: got {batching!r}, expected one of {', '.join(BATCHINGS)}")
+  validate.choice("batching", batching, BATCHINGS)
   return batching
 
 

@@ -19,11 +19,15 @@ class Algo:
     module: the module with `make_trainer(config, env)` and the config class.
     config: name of the config dataclass in `module`.
     fixed: config fields this algorithm name implies (TD3 is DDPG with `td3=True`).
+    short_episodes: `sea-jax train` starts it on the tasks of `base.SHORT_EPISODES` with their
+      shorter training episodes and the elapsed time unobserved (`base.short_episodes`), as
+      measured for it; False: the task's full episodes.
   """
 
   module: str
   config: str
   fixed: tuple[tuple[str, Any], ...] = ()
+  short_episodes: bool = False
 
   def load(self) -> tuple[Any, type]:
     """`(module, config class)`, imported on first use."""
@@ -32,10 +36,10 @@ class Algo:
 
 
 ALGOS: dict[str, Algo] = {
-    "ppo": Algo("sea_jax.agents.ppo", "PPOConfig"),
-    "sac": Algo("sea_jax.agents.sac", "SACConfig"),
-    "ddpg": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", False),)),
-    "td3": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", True),)),
+    "ppo": Algo("sea_jax.agents.ppo", "PPOConfig", short_episodes=True),
+    "sac": Algo("sea_jax.agents.sac", "SACConfig", short_episodes=True),
+    "ddpg": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", False),), short_episodes=True),
+    "td3": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", True),), short_episodes=True),
     "demo-dpg": Algo("sea_jax.agents.demo_dpg", "DemoDPGConfig"),
 }
 """Every algorithm, by the name the CLI and the benchmarks use."""

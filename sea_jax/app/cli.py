@@ -516,10 +516,12 @@ def _algo_module(algo: str):
     raise CliError(str(e)) from None
 
 
-def _default_agent_config(algo: str, action_mode: Optional[str] = None):
+def _default_agent_config(algo: str, action_mode: Optional[str] = None,
+                          task_settings: Optional[dict[str, Any]] = None):
   """The CLI's default config of an algorithm: the module's tuned settings for the SEA tasks
   (`ddpg.SEA_SETTINGS`) where it has them, in torque mode its `TORQUE_SETTINGS` over them
-  (`ppo.TORQUE_SETTINGS`), and a run that stops once it solves the task (TASK_SPEC's 90%), so
+  (`ppo.TORQUE_SETTINGS`), the task's (`task_settings`: the shorter training episodes of
+  `base.short_episodes`), and a run that stops once it solves the task (TASK_SPEC's 90%), so
   that a plain `sea-jax train` ends when it has a controller, with evaluations screened by
   their first `evaluation.SCREEN_EPISODES` episodes (a far-off policy costs about a third of an
   evaluation)."""
@@ -528,6 +530,7 @@ def _default_agent_config(algo: str, action_mode: Optional[str] = None):
   overrides = dict(getattr(module, "SEA_SETTINGS", {}))
   if action_mode == "torque":
     overrides.update(getattr(module, "TORQUE_SETTINGS", {}))
+  overrides.update(task_settings or {})
   overrides["stop_success_rate"] = evaluation.SOLVE_RATE
   overrides["eval_screen"] = evaluation.SCREEN_EPISODES
   overrides.update(dict(ALGOS[algo].fixed))
@@ -548,15 +551,21 @@ def _preset_defaults(algo: str, preset: str) -> tuple[Any, Any]:
 
 
 def _train_args_class(algo: str, preset: Optional[str] = None,
-                      action_mode: Optional[str] = None) -> type:
+                      action_mode: Optional[str] = None, task: Optional[str] = None) -> type:
   """`TrainOptions` plus `--algo`, `--task`, `--env.*` and the algorithm's config (`--<algo>.*`),
-  their defaults the tuned ones for `action_mode` (`--env.action-mode`) or `preset`'s."""
+  their defaults the tuned ones for `action_mode` (`--env.action-mode`) and `task` (`--task`:
+  `seed`'s shorter training episodes without the elapsed time, `base.short_episodes`, for the
+  algorithms measured with them) or `preset`'s."""
+  from sea_jax.agents import base
   from sea_jax.envs import env as env_lib
   _, config_cls = _algo_module(algo)
   env_flags = _env_flags_class()
   if preset is None:
-    default, default_env, default_task = (_default_agent_config(algo, action_mode), env_flags(),
-                                          DEFAULT_TASK)
+    env_fields, agent_fields = (base.short_episodes(task or DEFAULT_TASK)
+                                if ALGOS[algo].short_episodes else ({}, {}))
+    default, default_env, default_task = (
+        _default_agent_config(algo, action_mode, agent_fields), env_flags(**env_fields),
+        DEFAULT_TASK)
   else:
     env_config, default = _preset_defaults(algo, preset)
     default_env, default_task = env_flags.from_config(env_config), env_config.task
@@ -666,7 +675,7 @@ def cmd_train(argv: Sequence[str], context: _Context) -> int:
   if preset is not None and stored is not None:
     raise CliError(f"--preset {preset} sets up a new run; it cannot go with --resume {resume}")
   cls = _train_args_class(algo, preset if preset in ("paper",) else None,
-                          _peek(argv, "--env.action-mode"))
+                          _peek(argv, "--env.action-mode"), _peek(argv, "--task"))
   default = _args_from_spec(stored, cls, resume) if stored else None
   args = _parse(cls, argv, prog, default)
   if stored is None:
