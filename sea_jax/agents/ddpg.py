@@ -206,7 +206,9 @@ SEA_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(
 (with the env's `backend='fused'`): with `benchmarks/time_to_solve.py` DDPG solved `seed` in
 torque mode after 9.4 M env steps and `reach` in position mode after 2.7 M; TD3 `seed` after
 12.5 M and `reach` after 4.2 M (medians over training seeds 0-2, session 23; with the step sizes
-1e-3 of before, 13.3 / 5.1 / 17.1 / 6.6 M: README, "Time to solve"). `num_timesteps` is a budget
+1e-3 of before, 13.3 / 5.1 / 17.1 / 6.6 M: README, "Time to solve"); `seed` on 360-step training
+episodes with the time unobserved (`base.short_episodes`, the CLI's and the benchmark's `seed`
+default since session 26) after 6.4 M (DDPG) and 8.0 M (TD3). `num_timesteps` is a budget
 that leaves room (the CLI stops at the first solving evaluation). With the generic defaults
 (`action_repeat=1`) DDPG does not learn the arm."""
 
