@@ -263,10 +263,9 @@ def test_every_algorithm_takes_its_flags_and_round_trips_a_resume(algo):
   assert cli._spec_from_args(again).agent == spec.agent
 
 
-def test_torque_mode_starts_from_the_agents_torque_settings(monkeypatch, capsys):
-  # `--env.action-mode torque` starts PPO from `ppo.TORQUE_SETTINGS` (what the time-to-solve
-  # table trains `seed` with), not from its position-mode defaults; a flag still wins.
-  from sea_jax.agents import ppo
+@pytest.fixture
+def train_spec(monkeypatch):
+  """`train_spec(argv)`: the `RunSpec` that `sea-jax train argv` would start, without training."""
   specs = []
 
   class Captured(Exception):
@@ -277,11 +276,23 @@ def test_torque_mode_starts_from_the_agents_torque_settings(monkeypatch, capsys)
     raise Captured
 
   monkeypatch.setattr(session, "TrainSession", capture)
-  for argv in (["--task", "seed", "--env.action-mode", "torque"],
-               ["--task", "seed", "--env.action-mode=torque", "--ppo.unroll-length", "4"],
-               ["--task", "seed"]):
+
+  def spec_of(argv):
     with pytest.raises(Captured):
       cli.cmd_train(argv, cli._Context())
+    return specs[-1]
+
+  return spec_of
+
+
+def test_torque_mode_starts_from_the_agents_torque_settings(train_spec):
+  # `--env.action-mode torque` starts PPO from `ppo.TORQUE_SETTINGS` (what the time-to-solve
+  # table trains `seed` with), not from its position-mode defaults; a flag still wins.
+  from sea_jax.agents import ppo
+  specs = [train_spec(argv) for argv in (
+      ["--task", "seed", "--env.action-mode", "torque"],
+      ["--task", "seed", "--env.action-mode=torque", "--ppo.unroll-length", "4"],
+      ["--task", "seed"])]
   torque, flagged, position = (s.agent for s in specs)
   assert specs[0].env.action_mode == "torque" and specs[2].env.action_mode == "position"
   assert {k: getattr(torque, k) for k in ppo.TORQUE_SETTINGS} == dict(ppo.TORQUE_SETTINGS)
@@ -290,32 +301,18 @@ def test_torque_mode_starts_from_the_agents_torque_settings(monkeypatch, capsys)
   assert position.num_updates_per_batch == ppo.PPOConfig().num_updates_per_batch
 
 
-def test_seed_starts_the_learners_on_shorter_episodes_without_the_time(monkeypatch):
+def test_seed_starts_the_learners_on_shorter_episodes_without_the_time(train_spec):
   # `--task seed` starts PPO, SAC, DDPG and TD3 on `base.SHORT_EPISODES` (360 of 700 steps) with
   # the elapsed time unobserved (what the time-to-solve table trains `seed` with); `reach` and
-  # demo-dpg keep the full episodes and the time; flags still win, with the warning where the
-  # time is observed again.
+  # demo-dpg keep the full episodes and the time; flags still win.
   from sea_jax.agents import base
-  specs = []
-
-  class Captured(Exception):
-    pass
-
-  def capture(spec, *args, **kwargs):
-    specs.append(spec)
-    raise Captured
-
-  monkeypatch.setattr(session, "TrainSession", capture)
   argvs = [["--algo", a, "--task", "seed", "--env.action-mode", "torque"]
            for a in ("ppo", "sac", "ddpg", "td3")]
   argvs += [["--algo", "ppo", "--task=seed"], ["--algo", "ddpg", "--task", "reach"],
             ["--algo", "ddpg"], ["--algo", "demo-dpg", "--task", "seed"],
             ["--algo", "ddpg", "--task", "seed", "--ddpg.episode-length", "700"],
             ["--algo", "ppo", "--task", "seed", "--env.observe-time"]]
-  for argv in argvs:
-    with pytest.raises(Captured):
-      cli.cmd_train(argv, cli._Context())
-  *short, short_eq, reach, default, demo, full, observed = specs
+  *short, short_eq, reach, default, demo, full, observed = [train_spec(a) for a in argvs]
   for spec in (*short, short_eq):
     assert spec.task == "seed" and spec.agent.episode_length == base.SHORT_EPISODES["seed"] == 360
     assert not spec.env.observe_time
