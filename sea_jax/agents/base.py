@@ -26,9 +26,9 @@ env step, batch and replay sizes), `make_learn` (the gradient steps once learnin
 and `learning_means` (their metrics over a chunk).
 
 Public API:
-  `RunConfig`, `OffPolicyConfig`, `SHORT_EPISODES`, `short_episodes`, `Layout`, `make_layout`, `check_stepping`, `device_rng`, `Agent`,
-  `build_trainer`, `generic_evaluation`, `Repeated`, `repeat_step`, `make_learn`,
-  `learning_means`, `train`.
+  `RunConfig`, `OffPolicyConfig`, `SHORT_EPISODES`, `short_episodes`, `Layout`, `make_layout`,
+  `check_stepping`, `device_rng`, `Agent`, `build_trainer`, `generic_evaluation`, `Repeated`,
+  `repeat_step`, `make_learn`, `learning_means`, `train`.
 """
 
 from __future__ import annotations
