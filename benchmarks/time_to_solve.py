@@ -98,9 +98,8 @@ def short_episodes(agent: str, task: str) -> tuple[dict[str, Any], dict[str, Any
   the agent on for the task (`base.short_episodes`: `seed`'s 360 of 700 steps, the elapsed time
   unobserved), for the algorithms of `registry.ALGOS` that train with them (PPO, SAC, DDPG, TD3;
   not the guided, demonstration or Brax-PPO rows); `({}, {})` otherwise."""
-  from sea_jax.agents import base, registry
-  algo = registry.ALGOS.get(agent)
-  return base.short_episodes(task) if algo is not None and algo.short_episodes else ({}, {})
+  from sea_jax.agents import registry
+  return registry.short_episodes(agent, task)
 
 
 def env_config(agent: str, task: str, backend: str,

@@ -43,3 +43,15 @@ ALGOS: dict[str, Algo] = {
     "demo-dpg": Algo("sea_jax.agents.demo_dpg", "DemoDPGConfig"),
 }
 """Every algorithm, by the name the CLI and the benchmarks use."""
+
+
+def short_episodes(algo: str, task: str) -> tuple[dict[str, Any], dict[str, Any]]:
+  """`(env fields, agent fields)` that `algo` trains `task` with: `base.short_episodes(task)`
+  for an algorithm of `ALGOS` with `short_episodes` (PPO, SAC, DDPG, TD3), `({}, {})` for any
+  other name (demo-dpg, or a benchmark's row such as `ddpg_guided`). `sea-jax train` and the
+  time-to-solve benchmark both start from it."""
+  spec = ALGOS.get(algo)
+  if spec is None or not spec.short_episodes:
+    return {}, {}
+  from sea_jax.agents import base  # jax and the envs only where an algorithm is set up
+  return base.short_episodes(task)

@@ -556,13 +556,11 @@ def _train_args_class(algo: str, preset: Optional[str] = None,
   their defaults the tuned ones for `action_mode` (`--env.action-mode`) and `task` (`--task`:
   `seed`'s shorter training episodes without the elapsed time, `base.short_episodes`, for the
   algorithms measured with them) or `preset`'s."""
-  from sea_jax.agents import base
   from sea_jax.envs import env as env_lib
   _, config_cls = _algo_module(algo)
   env_flags = _env_flags_class()
   if preset is None:
-    env_fields, agent_fields = (base.short_episodes(task or DEFAULT_TASK)
-                                if ALGOS[algo].short_episodes else ({}, {}))
+    env_fields, agent_fields = registry.short_episodes(algo, task or DEFAULT_TASK)
     default, default_env, default_task = (
         _default_agent_config(algo, action_mode, agent_fields), env_flags(**env_fields),
         DEFAULT_TASK)
