@@ -93,20 +93,20 @@ always drives position mode (it is a reference generator for the env's internal 
 controller."""
 
 
-def short_episodes(agent: str, task: str) -> tuple[dict[str, Any], dict[str, Any]]:
-  """`(env fields, agent fields)` of the shorter training episodes that `sea-jax train` starts
-  the agent on for the task (`base.short_episodes`: `seed`'s 360 of 700 steps, the elapsed time
-  unobserved), for the algorithms of `registry.ALGOS` that train with them (PPO, SAC, DDPG, TD3;
-  not the guided, demonstration or Brax-PPO rows); `({}, {})` otherwise."""
+def task_defaults(agent: str, task: str) -> tuple[dict[str, Any], dict[str, Any]]:
+  """`(env fields, agent fields)` that `sea-jax train` starts the agent on for the task
+  (`registry.task_defaults`: `seed`'s shorter training episodes, 360 of 700 steps with the
+  elapsed time unobserved, for PPO, SAC, DDPG and TD3, and DDPG's `tau` 0.02 on `seed`), for the
+  algorithms of `registry.ALGOS`; not the guided, demonstration or Brax-PPO rows: `({}, {})`."""
   from sea_jax.agents import registry
-  return registry.short_episodes(agent, task)
+  return registry.task_defaults(agent, task)
 
 
 def env_config(agent: str, task: str, backend: str,
                overrides: Optional[dict[str, Any]] = None):
   """The env of a run: TASK_SPEC's task in the action mode of `ACTION_MODES` (position mode for
   the classical controller), on `backend`, with the time unobserved where the agent trains on
-  shorter episodes (`short_episodes`); a task with contacts (`insert`) always on MJX (the
+  shorter episodes (`task_defaults`); a task with contacts (`insert`) always on MJX (the
   fused backend refuses contacts); `overrides` (`--env-set FIELD=VALUE`, e.g.
   `observe_time=True`) applied last, to the training and the evaluation env alike."""
   from sea_jax.envs import env as env_lib
@@ -115,7 +115,7 @@ def env_config(agent: str, task: str, backend: str,
   if task in env_lib.CONTACT_TASKS:
     backend = "mjx"
   config = env_lib.EnvConfig(task=task, action_mode=mode, backend=backend,
-                             **short_episodes(agent, task)[0])
+                             **task_defaults(agent, task)[0])
   return with_overrides(config, overrides, "--env-set") if overrides else config
 
 
@@ -123,10 +123,9 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   """The agent's config for a task (long `num_timesteps`: the cap ends the run), with
   `overrides` (`--set FIELD=VALUE`) applied last.
 
-  On `seed`, PPO, SAC, DDPG and TD3 train on 360-step episodes (`short_episodes`; the env
-  config leaves the time unobserved). PPO and SAC: the modules' defaults (tuned on `reach` in
-  position mode); on `seed` in torque
-  mode, PPO's `ppo.TORQUE_SETTINGS` (each torque held for 5 control steps instead of 20, 8 SGD
+  On `seed`, PPO, SAC, DDPG and TD3 train on 360-step episodes, and DDPG with `tau` 0.02
+  (`task_defaults`; the env config leaves the time unobserved). PPO and SAC: the modules'
+  defaults (tuned on `reach` in position mode); on `seed` in torque mode, PPO's `ppo.TORQUE_SETTINGS` (each torque held for 5 control steps instead of 20, 8 SGD
   passes instead of 16; SAC's default target entropy follows the action mode by itself,
   `sac.default_target_entropy`). DDPG and TD3: the DDPG
   module's `SEA_SETTINGS`; `ddpg_guided` and `td3_guided` its `GUIDED_SETTINGS` (guided
@@ -168,7 +167,7 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
     from sea_jax.envs import env as env_lib
     horizon = env_lib.EnvConfig(task=task).horizon
     config = dataclasses.replace(config, steps_per_chunk=horizon // config.action_repeat)
-  config = dataclasses.replace(config, **short_episodes(agent, task)[1])
+  config = dataclasses.replace(config, **task_defaults(agent, task)[1])
   return with_overrides(config, overrides) if overrides else config
 
 

@@ -59,9 +59,21 @@ def test_seed_trains_the_registered_learners_on_shorter_episodes_without_the_tim
   # `--set` still wins, and the rows measured otherwise keep the full episodes and the time.
   assert tts.agent_config("ddpg", "seed", {"episode_length": 700}).episode_length == 700
   for agent in ("ddpg_guided", "ppo_brax", "demo_dpg", "classical"):
-    assert tts.short_episodes(agent, "seed") == ({}, {})
+    assert tts.task_defaults(agent, "seed") == ({}, {})
     assert tts.env_config(agent, "seed", "fused").observe_time
   assert tts.agent_config("ddpg_guided", "seed").episode_length is None
+
+
+def test_ddpg_trains_seed_with_its_measured_target_rate_and_nothing_else_does(tts):
+  # `registry.ALGOS["ddpg"].task_settings`: tau 0.02 on `seed` (SEA_SETTINGS' 0.01 elsewhere);
+  # TD3 shares the module and its settings but not this row's measurement.
+  from sea_jax.agents import ddpg
+  assert ddpg.SEA_SETTINGS["tau"] == 0.01
+  assert tts.agent_config("ddpg", "seed").tau == 0.02
+  assert tts.agent_config("ddpg", "seed", {"tau": 0.005}).tau == 0.005
+  assert tts.agent_config("ddpg", "reach").tau == 0.01
+  assert tts.agent_config("td3", "seed").tau == 0.01 and tts.agent_config("td3", "seed").td3
+  assert tts.agent_config("ddpg_guided", "seed").tau == 0.01
 
 
 @pytest.mark.parametrize("items, match", [

@@ -323,6 +323,10 @@ def test_seed_starts_the_learners_on_shorter_episodes_without_the_time(train_spe
     assert spec.agent.episode_length is None and spec.env.observe_time
   assert (full.agent.episode_length, full.env.observe_time) == (700, False)
   assert (observed.agent.episode_length, observed.env.observe_time) == (360, True)
+  # DDPG's own setting for `seed` (`registry.ALGOS["ddpg"].task_settings`), not TD3's or `reach`'s.
+  assert [getattr(s.agent, "tau", None) for s in short] == [None, 0.01, 0.02, 0.01]
+  assert (reach.agent.tau, default.agent.tau, full.agent.tau) == (0.01, 0.01, 0.02)
+  assert train_spec(["--algo", "ddpg", "--task", "seed", "--ddpg.tau", "0.005"]).agent.tau == 0.005
 
 
 def test_a_demo_dpg_run_is_evaluated_beside_its_dmp_alone(tmp_path, capsys):

@@ -286,7 +286,7 @@ def short_episodes(task: str) -> tuple[dict[str, Any], dict[str, Any]]:
   the first half of the episodes with the elapsed fraction `t / T` observed never sees the
   fractions of the second half that every evaluation reaches (`warn_time_observed`). `({}, {})`
   for a task that trains on its full episodes. `sea-jax train` starts PPO, SAC, DDPG and TD3 from
-  them (`registry.short_episodes(algo, task)`), as the time-to-solve benchmark does."""
+  them (`registry.task_defaults(algo, task)`), as the time-to-solve benchmark does."""
   length = SHORT_EPISODES.get(task)
   if length is None:
     return {}, {}

@@ -22,12 +22,16 @@ class Algo:
     short_episodes: `sea-jax train` starts it on the tasks of `base.SHORT_EPISODES` with their
       shorter training episodes and the elapsed time unobserved (`base.short_episodes`), as
       measured for it; False: the task's full episodes.
+    task_settings: `(task, ((field, value), ...))` pairs: config fields measured to learn that
+      task faster with this algorithm than its module's settings do (the time-to-solve table's
+      rows; README, "Settings per task"), over the module's and below any flag.
   """
 
   module: str
   config: str
   fixed: tuple[tuple[str, Any], ...] = ()
   short_episodes: bool = False
+  task_settings: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
 
   def load(self) -> tuple[Any, type]:
     """`(module, config class)`, imported on first use."""
@@ -38,20 +42,30 @@ class Algo:
 ALGOS: dict[str, Algo] = {
     "ppo": Algo("sea_jax.agents.ppo", "PPOConfig", short_episodes=True),
     "sac": Algo("sea_jax.agents.sac", "SACConfig", short_episodes=True),
-    "ddpg": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", False),), short_episodes=True),
+    # DDPG `seed`: target networks that follow twice as fast (tau 0.02, `SEA_SETTINGS`' 0.01)
+    # solved after 0.74x the env steps (median of training seeds 0-4, session 26); TD3 `seed`
+    # and both on `reach` were not faster with it, so it is DDPG's on `seed` alone.
+    "ddpg": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", False),), short_episodes=True,
+                 task_settings=(("seed", (("tau", 0.02),)),)),
     "td3": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", True),), short_episodes=True),
     "demo-dpg": Algo("sea_jax.agents.demo_dpg", "DemoDPGConfig"),
 }
 """Every algorithm, by the name the CLI and the benchmarks use."""
 
 
-def short_episodes(algo: str, task: str) -> tuple[dict[str, Any], dict[str, Any]]:
-  """`(env fields, agent fields)` that `algo` trains `task` with: `base.short_episodes(task)`
-  for an algorithm of `ALGOS` with `short_episodes` (PPO, SAC, DDPG, TD3), `({}, {})` for any
-  other name (demo-dpg, or a benchmark's row such as `ddpg_guided`). `sea-jax train` and the
-  time-to-solve benchmark both start from it."""
+def task_defaults(algo: str, task: str) -> tuple[dict[str, Any], dict[str, Any]]:
+  """`(env fields, agent fields)` that `algo` trains `task` with, over the module's settings:
+  `base.short_episodes(task)` for an algorithm of `ALGOS` with `short_episodes` (PPO, SAC, DDPG,
+  TD3), then its `task_settings` for the task; `({}, {})` for any other name (demo-dpg, or a
+  benchmark's row such as `ddpg_guided`). `sea-jax train` and the time-to-solve benchmark both
+  start from it, so the table measures what the command trains."""
   spec = ALGOS.get(algo)
-  if spec is None or not spec.short_episodes:
+  if spec is None:
     return {}, {}
-  from sea_jax.agents import base  # jax and the envs only where an algorithm is set up
-  return base.short_episodes(task)
+  env_fields: dict[str, Any] = {}
+  agent_fields: dict[str, Any] = {}
+  if spec.short_episodes:
+    from sea_jax.agents import base  # jax and the envs only where an algorithm is set up
+    env_fields, agent_fields = base.short_episodes(task)
+  agent_fields = {**agent_fields, **dict(dict(spec.task_settings).get(task, ()))}
+  return env_fields, agent_fields

@@ -520,8 +520,9 @@ def _default_agent_config(algo: str, action_mode: Optional[str] = None,
                           task_settings: Optional[dict[str, Any]] = None):
   """The CLI's default config of an algorithm: the module's tuned settings for the SEA tasks
   (`ddpg.SEA_SETTINGS`) where it has them, in torque mode its `TORQUE_SETTINGS` over them
-  (`ppo.TORQUE_SETTINGS`), the task's (`task_settings`: the shorter training episodes of
-  `base.short_episodes`), and a run that stops once it solves the task (TASK_SPEC's 90%), so
+  (`ppo.TORQUE_SETTINGS`), the task's (`task_settings`: `registry.task_defaults`' agent fields,
+  the shorter training episodes of `base.short_episodes` and the algorithm's settings measured
+  for the task), and a run that stops once it solves the task (TASK_SPEC's 90%), so
   that a plain `sea-jax train` ends when it has a controller, with evaluations screened by
   their first `evaluation.SCREEN_EPISODES` episodes (a far-off policy costs about a third of an
   evaluation)."""
@@ -554,13 +555,13 @@ def _train_args_class(algo: str, preset: Optional[str] = None,
                       action_mode: Optional[str] = None, task: Optional[str] = None) -> type:
   """`TrainOptions` plus `--algo`, `--task`, `--env.*` and the algorithm's config (`--<algo>.*`),
   their defaults the tuned ones for `action_mode` (`--env.action-mode`) and `task` (`--task`:
-  `seed`'s shorter training episodes without the elapsed time, `base.short_episodes`, for the
-  algorithms measured with them) or `preset`'s."""
+  `registry.task_defaults`, e.g. `seed`'s shorter training episodes without the elapsed time for
+  the algorithms measured with them, DDPG's `tau` on `seed`) or `preset`'s."""
   from sea_jax.envs import env as env_lib
   _, config_cls = _algo_module(algo)
   env_flags = _env_flags_class()
   if preset is None:
-    env_fields, agent_fields = registry.short_episodes(algo, task or DEFAULT_TASK)
+    env_fields, agent_fields = registry.task_defaults(algo, task or DEFAULT_TASK)
     default, default_env, default_task = (
         _default_agent_config(algo, action_mode, agent_fields), env_flags(**env_fields),
         DEFAULT_TASK)
