@@ -64,16 +64,23 @@ def test_seed_trains_the_registered_learners_on_shorter_episodes_without_the_tim
   assert tts.agent_config("ddpg_guided", "seed").episode_length is None
 
 
-def test_ddpg_trains_seed_with_its_measured_target_rate_and_nothing_else_does(tts):
-  # `registry.ALGOS["ddpg"].task_settings`: tau 0.02 on `seed` (SEA_SETTINGS' 0.01 elsewhere);
-  # TD3 shares the module and its settings but not this row's measurement.
+def test_ddpg_and_td3_train_seed_with_their_measured_settings_and_nothing_else_does(tts):
+  # `registry.ALGOS[...].task_settings`: DDPG's tau 0.02 on `seed` (SEA_SETTINGS' 0.01 elsewhere)
+  # and TD3's policy_delay 1 there (2 elsewhere); the two share the module and its settings but
+  # not each other's measurements, and the guided rows keep theirs.
   from sea_jax.agents import ddpg
-  assert ddpg.SEA_SETTINGS["tau"] == 0.01
-  assert tts.agent_config("ddpg", "seed").tau == 0.02
+  assert ddpg.SEA_SETTINGS["tau"] == 0.01 and ddpg.DDPGConfig().policy_delay == 2
+  seed_ddpg, seed_td3 = tts.agent_config("ddpg", "seed"), tts.agent_config("td3", "seed")
+  assert (seed_ddpg.tau, seed_ddpg.policy_delay, seed_ddpg.td3) == (0.02, 2, False)
+  assert (seed_td3.tau, seed_td3.policy_delay, seed_td3.actor_delay, seed_td3.td3) == (
+      0.01, 1, 1, True)
   assert tts.agent_config("ddpg", "seed", {"tau": 0.005}).tau == 0.005
-  assert tts.agent_config("ddpg", "reach").tau == 0.01
-  assert tts.agent_config("td3", "seed").tau == 0.01 and tts.agent_config("td3", "seed").td3
+  assert tts.agent_config("td3", "seed", {"policy_delay": 3}).policy_delay == 3
+  for task in ("reach", "reach-payload"):
+    assert tts.agent_config("ddpg", task).tau == tts.agent_config("td3", task).tau == 0.01
+    assert tts.agent_config("td3", task).actor_delay == 2
   assert tts.agent_config("ddpg_guided", "seed").tau == 0.01
+  assert tts.agent_config("td3_guided", "seed").actor_delay == 2
 
 
 @pytest.mark.parametrize("items, match", [

@@ -208,9 +208,10 @@ torque mode after 9.4 M env steps and `reach` in position mode after 2.7 M; TD3 
 12.5 M and `reach` after 4.2 M (medians over training seeds 0-2, session 23; with the step sizes
 1e-3 of before, 13.3 / 5.1 / 17.1 / 6.6 M: README, "Time to solve"); `seed` on 360-step training
 episodes with the time unobserved (`base.short_episodes`, the CLI's and the benchmark's `seed`
-default since session 26) after 6.4 M (DDPG) and 8.0 M (TD3). `num_timesteps` is a budget
-that leaves room (the CLI stops at the first solving evaluation). With the generic defaults
-(`action_repeat=1`) DDPG does not learn the arm."""
+default since session 26) after 6.4 M (DDPG) and 8.0 M (TD3); there with their `seed` settings
+of `registry.ALGOS` (`registry.task_defaults`: DDPG's `tau` 0.02, TD3's `policy_delay` 1) after
+4.8 M and 5.4 M. `num_timesteps` is a budget that leaves room (the CLI stops at the first
+solving evaluation). With the generic defaults (`action_repeat=1`) DDPG does not learn the arm."""
 
 
 GUIDED_SETTINGS: Mapping[str, Any] = types.MappingProxyType(dict(

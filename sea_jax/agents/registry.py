@@ -43,11 +43,16 @@ ALGOS: dict[str, Algo] = {
     "ppo": Algo("sea_jax.agents.ppo", "PPOConfig", short_episodes=True),
     "sac": Algo("sea_jax.agents.sac", "SACConfig", short_episodes=True),
     # DDPG `seed`: target networks that follow twice as fast (tau 0.02, `SEA_SETTINGS`' 0.01)
-    # solved after 0.74x the env steps (median of training seeds 0-4, session 26); TD3 `seed`
-    # and both on `reach` were not faster with it, so it is DDPG's on `seed` alone.
+    # solved after 0.74x the env steps (median of training seeds 0-4, session 26), and 0.77x
+    # the env steps in 0.70x the time beside 0.01 in one hour (seeds 0-2, session 27); TD3
+    # `seed` and both on `reach` were not faster with it, so it is DDPG's on `seed` alone.
     "ddpg": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", False),), short_episodes=True,
                  task_settings=(("seed", (("tau", 0.02),)),)),
-    "td3": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", True),), short_episodes=True),
+    # TD3 `seed`: the actor and the targets updated at every critic step (policy_delay 1, TD3's
+    # 2 elsewhere) solved after 0.66x the env steps in 0.69x the time beside 2 in one hour
+    # (every one of training seeds 0-2 fewer, session 27).
+    "td3": Algo("sea_jax.agents.ddpg", "DDPGConfig", (("td3", True),), short_episodes=True,
+                task_settings=(("seed", (("policy_delay", 1),)),)),
     "demo-dpg": Algo("sea_jax.agents.demo_dpg", "DemoDPGConfig"),
 }
 """Every algorithm, by the name the CLI and the benchmarks use."""
