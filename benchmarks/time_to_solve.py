@@ -125,8 +125,8 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   `overrides` (`--set FIELD=VALUE`) applied last.
 
   On `seed`, PPO, SAC, DDPG and TD3 train on 360-step episodes, DDPG with `tau` 0.02 and TD3
-  with `policy_delay` 1 (`task_defaults`; the env config leaves the time unobserved). PPO and SAC: the modules'
-  defaults (tuned on `reach` in position mode); on `seed` in torque mode, PPO's
+  with `policy_delay` 1 (`task_defaults`; the env config leaves the time unobserved). PPO and
+  SAC: the modules' defaults (tuned on `reach` in position mode); on `seed` in torque mode, PPO's
   `ppo.TORQUE_SETTINGS` (each torque held for 5 control steps instead of 20, 8 SGD passes
   instead of 16; SAC's default target entropy follows the action mode by itself,
   `sac.default_target_entropy`). DDPG and TD3: the DDPG
