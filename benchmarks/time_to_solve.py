@@ -95,10 +95,9 @@ controller."""
 
 def task_defaults(agent: str, task: str) -> tuple[dict[str, Any], dict[str, Any]]:
   """`(env fields, agent fields)` that `sea-jax train` starts the agent on for the task
-  (`registry.task_defaults`: `seed`'s shorter training episodes, 360 of 700 steps with the
-  elapsed time unobserved, for PPO, SAC, DDPG and TD3; DDPG's `tau` 0.02 and TD3's
-  `policy_delay` 1 on `seed`), for the algorithms of `registry.ALGOS`; not the guided,
-  demonstration or Brax-PPO rows: `({}, {})`."""
+  (`registry.task_defaults`: the task's shorter training episodes and the algorithm's own
+  settings for it, `registry.ALGOS[agent].task_settings`), for the algorithms of
+  `registry.ALGOS`; not the guided, demonstration or Brax-PPO rows: `({}, {})`."""
   from sea_jax.agents import registry
   return registry.task_defaults(agent, task)
 
@@ -124,10 +123,10 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   """The agent's config for a task (long `num_timesteps`: the cap ends the run), with
   `overrides` (`--set FIELD=VALUE`) applied last.
 
-  On `seed`, PPO, SAC, DDPG and TD3 train on 360-step episodes, DDPG with `tau` 0.02 and TD3
-  with `policy_delay` 1 (`task_defaults`; the env config leaves the time unobserved). PPO and
-  SAC: the modules' defaults (tuned on `reach` in position mode); on `seed` in torque mode, PPO's
-  `ppo.TORQUE_SETTINGS` (each torque held for 5 control steps instead of 20, 8 SGD passes
+  Over the settings below, `task_defaults` (e.g. `seed`'s 360-step episodes for PPO, SAC, DDPG
+  and TD3, the env config leaving the time unobserved, and DDPG's and TD3's own `seed`
+  settings in `registry.ALGOS`). PPO and SAC: the modules' defaults (tuned on `reach` in
+  position mode); on `seed` in torque mode, PPO's `ppo.TORQUE_SETTINGS` (each torque held for 5 control steps instead of 20, 8 SGD passes
   instead of 16; SAC's default target entropy follows the action mode by itself,
   `sac.default_target_entropy`). DDPG and TD3: the DDPG
   module's `SEA_SETTINGS`; `ddpg_guided` and `td3_guided` its `GUIDED_SETTINGS` (guided

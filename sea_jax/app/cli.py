@@ -555,8 +555,8 @@ def _train_args_class(algo: str, preset: Optional[str] = None,
                       action_mode: Optional[str] = None, task: Optional[str] = None) -> type:
   """`TrainOptions` plus `--algo`, `--task`, `--env.*` and the algorithm's config (`--<algo>.*`),
   their defaults the tuned ones for `action_mode` (`--env.action-mode`) and `task` (`--task`:
-  `registry.task_defaults`, e.g. `seed`'s shorter training episodes without the elapsed time for
-  the algorithms measured with them, DDPG's `tau` on `seed`) or `preset`'s."""
+  `registry.task_defaults`: the task's shorter training episodes and the algorithm's own settings
+  for it, `registry.ALGOS[algo].task_settings`) or `preset`'s."""
   from sea_jax.envs import env as env_lib
   _, config_cls = _algo_module(algo)
   env_flags = _env_flags_class()
