@@ -126,9 +126,9 @@ def agent_config(agent: str, task: str, overrides: Optional[dict[str, Any]] = No
   Over the settings below, `task_defaults` (e.g. `seed`'s 360-step episodes for PPO, SAC, DDPG
   and TD3, the env config leaving the time unobserved, and DDPG's and TD3's own `seed`
   settings in `registry.ALGOS`). PPO and SAC: the modules' defaults (tuned on `reach` in
-  position mode); on `seed` in torque mode, PPO's `ppo.TORQUE_SETTINGS` (each torque held for 5 control steps instead of 20, 8 SGD passes
-  instead of 16; SAC's default target entropy follows the action mode by itself,
-  `sac.default_target_entropy`). DDPG and TD3: the DDPG
+  position mode); on `seed` in torque mode, PPO's `ppo.TORQUE_SETTINGS` (each torque held for 5
+  control steps instead of 20, 8 SGD passes instead of 16; SAC's default target entropy follows
+  the action mode by itself, `sac.default_target_entropy`). DDPG and TD3: the DDPG
   module's `SEA_SETTINGS`; `ddpg_guided` and `td3_guided` its `GUIDED_SETTINGS` (guided
   exploration, `sea_jax.agents.guided`), `ddpg_mdgps` its `MDGPS_SETTINGS` (the trust region around
   the linearized actor, mirror-descent GPS). The learning-from-demonstration rows
