@@ -8,6 +8,7 @@ about as often). (DDPG and TD3: `tests/test_ddpg.py`; several devices and proces
 """
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -134,6 +135,19 @@ def test_ppo_chunk_no_recompile_bookkeeping_and_same_seed_same_run():
   assert metrics_c[0]["train/total_loss"] != metrics_a[0]["train/total_loss"]
   floats = [x for x in jax.tree.leaves(state_a) if jnp.issubdtype(x.dtype, jnp.floating)]
   assert all(bool(jnp.all(jnp.isfinite(x))) for x in floats)
+
+
+def test_ppo_shuffles_each_rollout_once_for_all_its_fields():
+  # `jax.random.permutation(key, x)` per field computed the same permutation once per field
+  # (9 here), each its own Threefry loops and sort in the compiled chunk (session 28: 851
+  # kernels of PPO `seed`'s chunk, 707 with one). The lowered chunk calls JAX's shuffle once
+  # per SGD pass body and takes every field at its indices.
+  trainer = ppo.make_trainer(ppo.PPOConfig(**TINY_PPO), cheap_env())
+  state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+  text = jax.jit(trainer.chunk).lower(state).as_text()
+  assert text.count("call @_shuffle(") == 1
+  # Each field taken at the indices (one lowered function per shape: `_take`, `_take_0`, ...).
+  assert len(re.findall(r"call @_take(_\d+)?\(", text)) >= 5
 
 
 @pytest.mark.parametrize("algo", ["ppo", "sac"])

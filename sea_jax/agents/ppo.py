@@ -494,8 +494,12 @@ def make_trainer(config: PPOConfig, env: Env, eval_env: Optional[Env] = None) ->
       return (opt_state, optax.apply_updates(params, updates)), metrics
 
     # Shuffle whole trajectories ([B, T] -> [num_minibatches, B / num_minibatches, T]).
+    # One permutation for every leaf: `jax.random.permutation(k_perm, x)` of an array of rank
+    # >= 2 is `x` taken at `permutation(k_perm, len(x))`, but per leaf XLA compiled the shuffle
+    # (its Threefry loops and sort) once per leaf; bitwise the same.
+    perm = jax.random.permutation(k_perm, jax.tree.leaves(data)[0].shape[0])
     shuffled = jax.tree.map(
-        lambda x: jax.random.permutation(k_perm, x).reshape(
+        lambda x: jnp.take(x, perm, axis=0, unique_indices=True).reshape(
             (config.num_minibatches, -1) + x.shape[1:]), data)
     keys = jax.random.split(k_loss, config.num_minibatches)
     return jax.lax.scan(minibatch_step, (opt_state, params), (shuffled, keys))
