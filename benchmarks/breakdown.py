@@ -6,8 +6,9 @@ learners are past their warm-up and learning), then `sea_jax.agents.profiling.br
 chunk under the JAX profiler, its executed instructions' time split by the agents' named scopes
 (env stepping, policy forward, gradient updates, replay), the host transfers between chunks, one
 TASK_SPEC evaluation (256 episodes), and the compile times of the chunk and of the evaluation
-(XLA's persistent cache off: real compiles). Prints a table (each piece's share of a chunk,
-the bottleneck) and writes JSON.
+(XLA's persistent cache off: real compiles), the chunk's XLA phase split by XLA:CPU's own
+profiler events (`profiling.compile_profile`). Prints two tables (each piece's share of a chunk,
+the bottleneck; the XLA compile's pieces and kernels) and writes JSON.
 
     python benchmarks/breakdown.py                         # PPO, SAC, DDPG, TD3 x seed, reach
     python benchmarks/breakdown.py --agents ppo,demo_dpg --tasks reach-payload
@@ -59,7 +60,7 @@ def measure(agent: str, task: str, warm_chunks: int, quick: bool) -> dict[str, A
   evaluate_fn = loop.task_spec_evaluation(env, trainer.make_policy, episodes,
                                           evaluation.EVAL_SEED, trainer.policy_env)
   state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-  chunk, phases = profiling.compile_phases(trainer.chunk, state, donate_argnums=(0,))
+  chunk, phases, xla = profiling.compile_profile(trainer.chunk, state, donate_argnums=(0,))
   for _ in range(warm_chunks):
     state, _ = chunk(state)
   jax.block_until_ready(state)
@@ -67,6 +68,7 @@ def measure(agent: str, task: str, warm_chunks: int, quick: bool) -> dict[str, A
   # The training loop's (donating) program, cold: the breakdown's own second compile of the
   # chunk reuses the traces of the functions inside it.
   result["compile_chunk_s"], result["compile_phases_s"] = sum(phases.values()), phases
+  result["compile_xla_profile"] = xla
   result.update(agent=agent, task=task, warm_chunks=warm_chunks,
                 env_steps=int(trainer.env_steps(state)),
                 env_steps_per_s=result["env_steps_per_chunk"] / result["chunk_s"],
@@ -108,6 +110,10 @@ def main(argv: Optional[list[str]] = None) -> int:
   print(f"\nTime per training chunk by piece ({machine['cpu_count']} CPU cores, "
         f"{machine['device']}; load {machine['load_at_start']} -> {machine['load_at_end']})")
   print(profiling.format_breakdown([(f"{r['agent']} {r['task']}", r) for r in rows]))
+  print("\nThe chunk's XLA compile, from XLA:CPU's own profiler events (serial: HLO passes, "
+        "thunk and kernel emission; then the kernels' code generation on every core)")
+  print(profiling.format_xla_compile([(f"{r['agent']} {r['task']}", r["compile_xla_profile"])
+                                      for r in rows]))
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
   tmp = out.with_suffix(".tmp")

@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import probe_envs
@@ -111,6 +112,35 @@ def test_compile_phases_times_trace_lower_and_xla_and_compiles_the_function():
   assert float(compiled(jnp.ones(3), jnp.full(3, 2.0))) == 6.0
 
 
+def test_compile_profile_splits_xla_into_its_serial_phases_and_parallel_codegen():
+  # A program this process's cache has never seen (the tests' persistent compilation cache
+  # would serve it without XLA: no compile events): a constant of this run in it.
+  salt = float(np.random.default_rng().integers(1, 2**20))
+
+  def fn(x, y):  # a few distinct kernels: a matmul, a reduction, elementwise chains
+    z = jnp.tanh(x @ y) * 2.0 + jnp.sin(x + salt)
+    return z.sum(axis=0), jnp.exp(z).max()
+
+  x = jnp.ones((16, 16))
+  compiled, phases, xla = profiling.compile_profile(fn, x, x)
+  assert set(phases) == {"trace", "lower", "xla"}
+  np.testing.assert_allclose(compiled(x, x)[1], fn(x, x)[1], rtol=1e-5)
+  # XLA:CPU's own events on this jaxlib: each serial piece inside the compile's wall time.
+  assert xla["compiled_by_xla"] and xla["wall_s"] == phases["xla"] and xla["cpu_s"] > 0
+  serial = [xla[k] for k in ("hlo_passes_s", "thunk_emission_s", "codegen_s")]
+  assert all(v is not None and v > 0 for v in serial) and sum(serial) <= xla["wall_s"]
+  assert xla["codegen_tasks"] >= 2 and xla["fusions"] >= 1
+  assert 0 < xla["fusion_emitter_cpu_s"] <= xla["codegen_cpu_s"]
+  # More distinct kernels, more code generation tasks.
+  _, _, bigger = profiling.compile_profile(
+      lambda x, y: [fn(x * k, y + k) for k in range(1, 9)], x, x)
+  assert bigger["codegen_tasks"] > xla["codegen_tasks"]
+  table = profiling.format_xla_compile([("small", xla), ("unknown", dict(
+      xla, hlo_passes_s=None, codegen_tasks=None, codegen_cpu_s=None, fusions=None))])
+  assert table.splitlines()[2].startswith("small") and f"{xla['codegen_tasks']:>6d}" in table
+  assert table.splitlines()[3].count(" -") >= 4  # events this XLA does not name: "-"
+
+
 def test_the_breakdown_benchmark_measures_an_agent_with_its_time_to_solve_settings():
   import importlib.util
   import pathlib
@@ -126,3 +156,5 @@ def test_the_breakdown_benchmark_measures_an_agent_with_its_time_to_solve_settin
   phases = row["compile_phases_s"]
   assert set(phases) == {"trace", "lower", "xla"}
   assert row["compile_chunk_s"] == pytest.approx(sum(phases.values()))
+  xla = row["compile_xla_profile"]  # the tests' cache may have served the chunk
+  assert (xla["codegen_tasks"] > 10) if xla["compiled_by_xla"] else xla["codegen_tasks"] is None

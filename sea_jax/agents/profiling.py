@@ -20,7 +20,10 @@ Public API:
   `op_scopes(hlo_text) -> {instruction: (opcode, scope)}`; `scope_of(op_name) -> scope`;
   `marked_scopes(fn, *args)`: the scopes a function's lowering uses.
   `chunk_breakdown(compiled_chunk, state) -> dict`; `breakdown(trainer, state, evaluate_fn)`;
-  `compile_phases(fn, *args)`: a compile timed by phase (trace, lower, XLA).
+  `compile_phases(fn, *args)`: a compile timed by phase (trace, lower, XLA);
+  `compile_profile(fn, *args)`: the same with the XLA phase split (`xla_compile_profile`:
+  HLO passes, thunk emission, the kernels' code generation, CPU time and kernels);
+  `format_xla_compile(rows) -> str`: a table of such splits.
   `format_breakdown(rows) -> str`: a table of several breakdowns; `bottleneck(result)`.
 """
 
@@ -30,6 +33,7 @@ import functools
 import glob
 import os
 import re
+import resource
 import tempfile
 import time
 from typing import Any, Callable, Mapping, Optional, Sequence
@@ -102,8 +106,9 @@ def op_scopes(hlo_text: str) -> dict[str, tuple[str, str]]:
   return out
 
 
-def _trace_events(trace_dir: str):
-  """`(name, duration_s)` of the XLA events in the newest trace under `trace_dir`."""
+def _trace_lines(trace_dir: str):
+  """`(thread, name, duration_s)` of the events off the Python thread in the newest trace
+  under `trace_dir`."""
   files = sorted(glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True),
                  key=os.path.getmtime)
   if not files:
@@ -116,7 +121,13 @@ def _trace_events(trace_dir: str):
       if line.name == "python":
         continue
       for event in line.events:
-        yield event.name, event.duration_ns * 1e-9
+        yield line.name, event.name, event.duration_ns * 1e-9
+
+
+def _trace_events(trace_dir: str):
+  """`(name, duration_s)` of the XLA events in the newest trace under `trace_dir`."""
+  for _, name, seconds in _trace_lines(trace_dir):
+    yield name, seconds
 
 
 def chunk_breakdown(compiled: Any, state: Any) -> dict[str, Any]:
@@ -166,14 +177,90 @@ def compile_phases(fn: Callable, *args, donate_argnums: tuple[int, ...] = ()
   """`jax.jit(fn, donate_argnums=...)` compiled for `args`, and the seconds of each phase of its
   compilation: `trace` (Python runs `fn` on abstract values into a jaxpr), `lower` (the jaxpr
   to StableHLO) and `xla` (XLA's passes and code generation, LLVM included)."""
+  compiled, phases, _ = _compile(fn, args, donate_argnums, profile_xla=False)
+  return compiled, phases
+
+
+def compile_profile(fn: Callable, *args, donate_argnums: tuple[int, ...] = ()
+                    ) -> tuple[Any, dict[str, float], dict[str, Any]]:
+  """`compile_phases`, with its XLA phase compiled under the JAX profiler and split by
+  `xla_compile_profile`: `(compiled, phases, xla)`."""
+  return _compile(fn, args, donate_argnums, profile_xla=True)
+
+
+def _compile(fn, args, donate_argnums, profile_xla):
   t0 = time.perf_counter()
   traced = jax.jit(fn, donate_argnums=donate_argnums).trace(*args)
   t1 = time.perf_counter()
   lowered = traced.lower()
   t2 = time.perf_counter()
-  compiled = lowered.compile()
-  t3 = time.perf_counter()
-  return compiled, {"trace": t1 - t0, "lower": t2 - t1, "xla": t3 - t2}
+  if profile_xla:  # the compile's own wall time, not the profiler's start or the trace's read
+    compiled, xla = xla_compile_profile(lowered)
+    t3 = t2 + xla["wall_s"]
+  else:
+    compiled, xla = lowered.compile(), None
+    t3 = time.perf_counter()
+  return compiled, {"trace": t1 - t0, "lower": t2 - t1, "xla": t3 - t2}, xla
+
+
+# XLA:CPU's own trace events of a compilation (jaxlib 0.9.2), on the thread that compiles
+# (`PjRtCompilerThreadPool`) and on its code generation pool (`xla-cpu-codegen`).
+_XLA_SERIAL = {
+    "hlo_passes_s": ("HLO passes through layout assignment", "HLO passes after layout assignment"),
+    "thunk_emission_s": ("ThunkEmitter::EmitEntryComputation", "ThunkEmitter::ConsumeKernels"),
+    "codegen_s": ("JitCompiler::Compile",),
+}
+_CODEGEN_TASK, _FUSION_EMITTER = "TaskDispatcher::dispatch", "FusionCompiler::Compile"
+
+
+def _cpu_seconds() -> float:
+  """This process's CPU time, all its threads, user and system."""
+  usage = resource.getrusage(resource.RUSAGE_SELF)
+  return usage.ru_utime + usage.ru_stime
+
+
+def xla_compile_profile(lowered: Any) -> tuple[Any, dict[str, Any]]:
+  """`lowered.compile()` under the JAX profiler, and where XLA:CPU's time went.
+
+  Returns `(compiled, profile)`; `profile`: `wall_s` and `cpu_s` (this process's CPU time over
+  the compile, every thread: `cpu_s / wall_s` is the cores XLA kept busy); on the compiling
+  thread, one after the other, `hlo_passes_s` (XLA's HLO passes, before and after layout
+  assignment), `thunk_emission_s` (the program's thunks and its kernels' IR emitted) and
+  `codegen_s` (the wall time of the kernels' compilation to machine code, spread over the code
+  generation threads); on those threads `codegen_cpu_s` (their summed time), `codegen_tasks`
+  (the compilation tasks: about one per distinct kernel), `fusion_emitter_cpu_s` and
+  `fusions` (the fusions lowered through XLA's MLIR emitters, within those tasks). A value
+  is None where this XLA names no such event; all are, and `compiled_by_xla` is False, where
+  the executable came from JAX's persistent compilation cache (for real compiles, run with the
+  cache off: `jax.config.update("jax_compilation_cache_dir", None)` before the first compile).
+  """
+  phases = {name: 0.0 for name in _XLA_SERIAL}
+  found = set()
+  codegen = {"codegen_cpu_s": 0.0, "codegen_tasks": 0, "fusion_emitter_cpu_s": 0.0,
+             "fusions": 0}
+  with tempfile.TemporaryDirectory(prefix="sea_jax_compile_profile_") as trace_dir:
+    with jax.profiler.trace(trace_dir):
+      t0, c0 = time.perf_counter(), _cpu_seconds()
+      compiled = lowered.compile()
+      wall, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
+    for line, name, seconds in _trace_lines(trace_dir):
+      if "codegen" in line:
+        if name == _CODEGEN_TASK:
+          codegen["codegen_cpu_s"] += seconds
+          codegen["codegen_tasks"] += 1
+        elif name == _FUSION_EMITTER:
+          codegen["fusion_emitter_cpu_s"] += seconds
+          codegen["fusions"] += 1
+        continue
+      for phase, names in _XLA_SERIAL.items():
+        if name in names:
+          phases[phase] += seconds
+          found.add(phase)
+  out = {"wall_s": wall, "cpu_s": cpu, "compiled_by_xla": bool(found)}
+  out.update({k: (v if k in found else None) for k, v in phases.items()})
+  if not codegen["codegen_tasks"]:
+    codegen = dict.fromkeys(codegen)
+  return compiled, {**out, **codegen}
 
 
 def breakdown(trainer: Any, state: Any,
@@ -240,4 +327,26 @@ def format_breakdown(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
     lines.append(f"{label:<24} {r['compile_chunk_s']:>9.1f} {phases:>17} {r['chunk_s']:>8.3f} "
                  f"{r['env_steps_per_chunk'] / r['chunk_s']:>10,.0f} {shares} "
                  f"{r['eval_s']:>7.2f} {r['compile_eval_s']:>8.1f}  {bottleneck(r)}")
+  return "\n".join(lines)
+
+
+def format_xla_compile(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
+  """A table of `(label, xla_compile_profile's profile)` rows: the XLA phase's wall and CPU
+  seconds, its serial pieces, the parallel code generation and the kernels it compiled."""
+  head = (f"{'run':<24} {'xla s':>6} {'cpu s':>6} {'cores':>5} {'hlo s':>6} {'emit s':>6} "
+          f"{'codegen s':>9} {'cg cpu s':>8} {'tasks':>6} {'ms/task':>7} {'fusions':>7}")
+  lines = [head, "-" * len(head)]
+
+  def cell(value, width, fmt):
+    return f"{value:>{width}{fmt}}" if value is not None else f"{'-':>{width}}"
+
+  for label, p in rows:
+    per_task = (1e3 * p["codegen_cpu_s"] / p["codegen_tasks"]
+                if p.get("codegen_tasks") else None)
+    lines.append(
+        f"{label:<24} {p['wall_s']:>6.2f} {p['cpu_s']:>6.2f} {p['cpu_s'] / p['wall_s']:>5.2f} "
+        f"{cell(p['hlo_passes_s'], 6, '.2f')} {cell(p['thunk_emission_s'], 6, '.2f')} "
+        f"{cell(p['codegen_s'], 9, '.2f')} {cell(p['codegen_cpu_s'], 8, '.2f')} "
+        f"{cell(p['codegen_tasks'], 6, 'd')} {cell(per_task, 7, '.1f')} "
+        f"{cell(p['fusions'], 7, 'd')}")
   return "\n".join(lines)
