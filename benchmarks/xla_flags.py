@@ -2,7 +2,9 @@
 
 Each (flags, agent, task) runs in its own process (XLA reads `XLA_FLAGS` once, at start): the
 agent's trainer as `benchmarks/time_to_solve.py` builds it, its chunk compiled ahead of time
-(timed, persistent cache off), then `--chunks` chunks timed one by one (the median is reported).
+(timed, persistent cache off; its XLA phase split by `sea_jax.agents.profiling.xla_compile_profile`:
+the cores it kept busy, the code generation's tasks), then `--chunks` chunks timed one by one (the
+median is reported).
 A flag that shortens the compile but slows the chunk pays only in runs shorter than
 `compile saved / (chunk slowdown per chunk) x chunk time`; the table gives both.
 
@@ -40,6 +42,7 @@ def worker(agent: str, task: str, chunks: int) -> dict[str, Any]:
   import jax
   jax.config.update("jax_compilation_cache_dir", None)
   import time_to_solve
+  from sea_jax.agents import profiling
   from sea_jax.envs import make
 
   module = time_to_solve.agent_module(agent)
@@ -47,8 +50,10 @@ def worker(agent: str, task: str, chunks: int) -> dict[str, Any]:
                                 make.make_env(time_to_solve.env_config(agent, task, "fused")))
   state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
   t0 = time.perf_counter()
-  chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
-  compile_s = time.perf_counter() - t0
+  lowered = jax.jit(trainer.chunk, donate_argnums=0).lower(state)
+  lower_s = time.perf_counter() - t0
+  chunk, xla = profiling.xla_compile_profile(lowered)  # the XLA phase split, and its kernels
+  compile_s = lower_s + xla["wall_s"]
   times = []
   for _ in range(chunks):
     t0 = time.perf_counter()
@@ -59,7 +64,7 @@ def worker(agent: str, task: str, chunks: int) -> dict[str, Any]:
   steps = int(trainer.config.env_steps_per_chunk)
   return {"agent": agent, "task": task, "compile_s": compile_s, "chunk_s": chunk_s,
           "chunk_times_s": times, "env_steps_per_s": steps / chunk_s,
-          "env_steps_per_chunk": steps}
+          "env_steps_per_chunk": steps, "xla_profile": xla}
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -94,13 +99,17 @@ def main(argv: Optional[list[str]] = None) -> int:
           print(f"  failed: {rows[-1]['error']}", flush=True)
           continue
         rows.append({"flags": flags, **json.loads(res.stdout.strip().splitlines()[-1])})
-  print(f"\n{'agent':<6} {'task':<7} {'compile s':>9} {'chunk s':>8} {'env steps/s':>12}"
-        "  XLA_FLAGS")
+  print(f"\n{'agent':<6} {'task':<7} {'compile s':>9} {'xla s':>6} {'cores':>5} {'tasks':>6} "
+        f"{'chunk s':>8} {'env steps/s':>12}  XLA_FLAGS")
   for r in rows:
     if "error" in r:
       print(f"{r['agent']:<6} {r['task']:<7} {'failed':>9}  {r['flags'] or '(defaults)'}")
       continue
-    print(f"{r['agent']:<6} {r['task']:<7} {r['compile_s']:>9.1f} {r['chunk_s']:>8.3f} "
+    xla = r.get("xla_profile") or {}
+    split = (f"{xla['wall_s']:>6.1f} {xla['cpu_s'] / xla['wall_s']:>5.2f} "
+             f"{xla['codegen_tasks'] if xla.get('codegen_tasks') is not None else '-':>6}"
+             if xla.get("wall_s") else f"{'-':>6} {'-':>5} {'-':>6}")
+    print(f"{r['agent']:<6} {r['task']:<7} {r['compile_s']:>9.1f} {split} {r['chunk_s']:>8.3f} "
           f"{r['env_steps_per_s']:>12,.0f}  {r['flags'] or '(defaults)'}")
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)

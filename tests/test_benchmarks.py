@@ -291,7 +291,8 @@ def test_xla_flags_runs_each_flag_set_in_its_own_process_and_reports_failures(tm
     if "bogus" in env["XLA_FLAGS"]:
       return subprocess.CompletedProcess(cmd, 1, "", "F0000 Unknown flag: --bogus")
     row = {"agent": "ppo", "task": "reach", "compile_s": 8.0, "chunk_s": 1.5,
-           "chunk_times_s": [1.6, 1.5], "env_steps_per_s": 2e5, "env_steps_per_chunk": 300000}
+           "chunk_times_s": [1.6, 1.5], "env_steps_per_s": 2e5, "env_steps_per_chunk": 300000,
+           "xla_profile": {"wall_s": 6.0, "cpu_s": 10.2, "codegen_tasks": 431}}
     return subprocess.CompletedProcess(cmd, 0, "log line\n" + json.dumps(row) + "\n", "")
 
   monkeypatch.setattr(module.subprocess, "run", run)
@@ -304,6 +305,8 @@ def test_xla_flags_runs_each_flag_set_in_its_own_process_and_reports_failures(tm
   assert rows[1]["error"] == ["F0000 Unknown flag: --bogus"]
   table = capsys.readouterr().out
   assert "(defaults)" in table and "failed" in table
+  (line,) = [l for l in table.splitlines() if l.endswith("(defaults)")]
+  assert line.split()[2:6] == ["8.0", "6.0", "1.70", "431"]  # compile, XLA, cores, tasks
 
 
 def test_insert_runs_on_mjx_and_its_rows_carry_the_peak_contact_force(tts, tmp_path, monkeypatch,
