@@ -2,7 +2,7 @@
 
 Each (flags, agent, task) runs in its own process (XLA reads `XLA_FLAGS` once, at start): the
 agent's trainer as `benchmarks/time_to_solve.py` builds it, its chunk compiled ahead of time
-(timed, persistent cache off; its XLA phase split by `sea_jax.agents.profiling.xla_compile_profile`:
+(timed, persistent cache off; its XLA phase split by `sea_jax.agents.profiling.compile_profile`:
 the cores it kept busy, the code generation's tasks), then `--chunks` chunks timed one by one (the
 median is reported).
 A flag that shortens the compile but slows the chunk pays only in runs shorter than
@@ -49,11 +49,8 @@ def worker(agent: str, task: str, chunks: int) -> dict[str, Any]:
   trainer = module.make_trainer(time_to_solve.agent_config(agent, task),
                                 make.make_env(time_to_solve.env_config(agent, task, "fused")))
   state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-  t0 = time.perf_counter()
-  lowered = jax.jit(trainer.chunk, donate_argnums=0).lower(state)
-  lower_s = time.perf_counter() - t0
-  chunk, xla = profiling.xla_compile_profile(lowered)  # the XLA phase split, and its kernels
-  compile_s = lower_s + xla["wall_s"]
+  chunk, phases, xla = profiling.compile_profile(trainer.chunk, state, donate_argnums=(0,))
+  compile_s = sum(phases.values())  # trace, lower and XLA; `xla` splits the last
   times = []
   for _ in range(chunks):
     t0 = time.perf_counter()
