@@ -83,6 +83,19 @@ def test_ddpg_and_td3_train_seed_with_their_measured_settings_and_nothing_else_d
   assert tts.agent_config("td3_guided", "seed").actor_delay == 2
 
 
+def test_ppo_trains_seed_on_a_quarter_of_its_envs_and_reach_on_all(tts):
+  # `registry.ALGOS["ppo"].task_settings` (session 29): 128 envs on `seed` over the torque
+  # settings, PPOConfig's 512 on the other tasks; `--set` still wins.
+  from sea_jax.agents import ppo
+  seed, reach = tts.agent_config("ppo", "seed"), tts.agent_config("ppo", "reach")
+  assert (seed.num_envs, reach.num_envs, ppo.PPOConfig().num_envs) == (128, 512, 512)
+  assert {k: getattr(seed, k) for k in ppo.TORQUE_SETTINGS} == dict(ppo.TORQUE_SETTINGS)
+  assert seed.num_envs % seed.num_minibatches == 0
+  assert tts.agent_config("ppo", "seed", {"num_envs": 512}).num_envs == 512
+  for agent in ("sac", "ddpg", "td3", "ppo_brax"):
+    assert tts.agent_config(agent, "seed").num_envs == tts.agent_config(agent, "reach").num_envs
+
+
 @pytest.mark.parametrize("items, match", [
     (["num_envs"], "FIELD=VALUE"), (["=3"], "FIELD=VALUE"), (["2x=3"], "FIELD=VALUE")])
 def test_malformed_overrides_are_refused(tts, items, match):

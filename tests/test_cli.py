@@ -327,6 +327,11 @@ def test_seed_starts_the_learners_on_shorter_episodes_without_the_time(train_spe
   assert [getattr(s.agent, "tau", None) for s in short] == [None, 0.01, 0.02, 0.01]
   assert (reach.agent.tau, default.agent.tau, full.agent.tau) == (0.01, 0.01, 0.02)
   assert train_spec(["--algo", "ddpg", "--task", "seed", "--ddpg.tau", "0.005"]).agent.tau == 0.005
+  # PPO's (128 envs on `seed`, in either action mode; 512 on `reach`), and the flag winning.
+  assert (short[0].agent.num_envs, short_eq.agent.num_envs, observed.agent.num_envs) == (128,) * 3
+  assert train_spec(["--algo", "ppo", "--task", "reach"]).agent.num_envs == 512
+  assert train_spec(["--algo", "ppo", "--task", "seed", "--ppo.num-envs", "256"]
+                    ).agent.num_envs == 256
   # TD3's (`policy_delay` 1 on `seed`), and the flag still winning.
   assert [getattr(s.agent, "policy_delay", None) for s in short] == [None, None, 2, 1]
   assert train_spec(["--algo", "td3", "--task", "reach"]).agent.actor_delay == 2
