@@ -222,7 +222,8 @@ about the same time (0.95 per decision), 16 decisions per env per rollout; 8 SGD
 each rollout instead of 16 (the updates are most of a torque-mode chunk: a chunk with 8 costs
 0.51x one with 16, `benchmarks/chunk_ab.py`, and `seed` needs about 15% more env steps, so it is
 solved in a quarter to a third less time; session 17's A/Bs over 3 seeds, README "Time to
-solve")."""
+solve"). On `seed` the CLI and the time-to-solve benchmark also train on 128 envs instead of 512
+(`registry.ALGOS["ppo"].task_settings`, session 29)."""
 
 
 # --------------------------------------------------------------------------------------------
