@@ -43,7 +43,8 @@ ALGOS: dict[str, Algo] = {
     # PPO `seed`: 128 envs instead of 512 (each rollout a quarter of the samples, reused by the
     # same 8 SGD passes) solved after 0.37-0.70 M env steps instead of 0.98-1.80 M, in about half
     # the training time after the first chunk (training seeds 0-4 alternated with 512 in one
-    # hour, session 29); `reach` with 128 or 256 envs needed more env steps and more time.
+    # hour, session 29; in position mode too, seeds 0-2); `reach` with 128 or 256 envs needed
+    # more env steps and more time.
     "ppo": Algo("sea_jax.agents.ppo", "PPOConfig", short_episodes=True,
                 task_settings=(("seed", (("num_envs", 128),)),)),
     "sac": Algo("sea_jax.agents.sac", "SACConfig", short_episodes=True),
